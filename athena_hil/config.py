@@ -1,0 +1,557 @@
+"""Typed, validated robot configuration (``config/robot.yaml``).
+
+Every value is checked on load: type, finiteness, sign, list length and the
+relations between keys (seed Note 1: dt > T_S; T_S = u * t_s).  A bad file
+raises :class:`ConfigError` naming the file, the key, what was found and what
+was expected.  Conditions that are legal but worth knowing (a level change
+that a_max cannot make within dt) are returned as warnings.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import yaml
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+CONFIG_DIR = REPO_ROOT / "config"
+DEFAULT_CONFIG_PATH = CONFIG_DIR / "robot.yaml"
+
+AXIS_NAMES = ("q1", "q2", "q3", "q4")
+# Integer-multiple checks tolerate this relative float error (0.1 / 0.01 = 9.999...).
+_RATIO_TOLERANCE = 1e-9
+
+
+class ConfigError(ValueError):
+    """A configuration file or value is unusable.  The message names file and key."""
+
+
+# --------------------------------------------------------------------------- readers
+def load_yaml_file(path: Path) -> Any:
+    """Read a YAML file; syntax errors become ConfigError with line and column."""
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: cannot read: {exc}") from None
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        problem = getattr(exc, "problem", None) or str(exc)
+        raise ConfigError(f"{path}: YAML syntax error{where}: {problem}") from None
+
+
+class Section:
+    """A mapping in the YAML with its dotted key path, for precise errors.
+
+    ``known`` keys are declared by the readers; :meth:`finish` rejects the rest,
+    so a misspelt key is an error instead of a silently ignored default.
+    """
+
+    def __init__(self, source: str, key: str, data: Any):
+        self.source = source
+        self.key = key
+        if not isinstance(data, Mapping):
+            raise self.error_for(key, data, "a mapping (section)")
+        self.data = data
+        self._used: set[str] = set()
+
+    def path(self, name: str) -> str:
+        return f"{self.key}.{name}" if self.key else name
+
+    def error_for(self, key: str, found: Any, expected: str) -> ConfigError:
+        return ConfigError(
+            f"{self.source}: key '{key}': found {_describe(found)}, expected {expected}"
+        )
+
+    def error(self, name: str, found: Any, expected: str) -> ConfigError:
+        return self.error_for(self.path(name), found, expected)
+
+    def raw(self, name: str, default: Any = ...) -> Any:
+        self._used.add(name)
+        if name not in self.data:
+            if default is ...:
+                raise ConfigError(f"{self.source}: key '{self.path(name)}' is missing")
+            return default
+        return self.data[name]
+
+    def has(self, name: str) -> bool:
+        return name in self.data
+
+    def section(self, name: str) -> "Section":
+        return Section(self.source, self.path(name), self.raw(name))
+
+    def number(self, name: str, *, positive: bool = False, non_negative: bool = False,
+               default: Any = ...) -> float:
+        return _as_number(self, name, self.raw(name, default), positive, non_negative)
+
+    def integer(self, name: str, *, choices: Sequence[int] | None = None,
+                minimum: int | None = None, default: Any = ...) -> int:
+        value = self.raw(name, default)
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise self.error(name, value, "an integer")
+        if choices is not None and value not in choices:
+            raise self.error(name, value, f"one of {list(choices)}")
+        if minimum is not None and value < minimum:
+            raise self.error(name, value, f"an integer >= {minimum}")
+        return value
+
+    def boolean(self, name: str, default: Any = ...) -> bool:
+        value = self.raw(name, default)
+        if not isinstance(value, bool):
+            raise self.error(name, value, "true or false")
+        return value
+
+    def string(self, name: str, default: Any = ...) -> str:
+        value = self.raw(name, default)
+        if not isinstance(value, str) or not value:
+            raise self.error(name, value, "a non-empty string")
+        return value
+
+    def numbers(self, name: str, length: int | None = None, *, positive: bool = False,
+                increasing: bool = False, default: Any = ...) -> tuple[float, ...]:
+        value = self.raw(name, default)
+        if not isinstance(value, (list, tuple)):
+            raise self.error(name, value, f"a list of {length or 'some'} numbers")
+        if length is not None and len(value) != length:
+            raise self.error(name, value, f"a list of exactly {length} numbers")
+        out = tuple(_as_number(self, f"{name}[{i}]", v, positive, False)
+                    for i, v in enumerate(value))
+        if increasing and any(b <= a for a, b in zip(out, out[1:])):
+            raise self.error(name, value, "strictly increasing values")
+        return out
+
+    def interval(self, name: str, default: Any = ...) -> tuple[float, float]:
+        lo, hi = self.numbers(name, 2, default=default)
+        if not lo < hi:
+            raise self.error(name, [lo, hi], "[min, max] with min < max")
+        return lo, hi
+
+    def finish(self) -> None:
+        unknown = sorted(set(map(str, self.data)) - self._used)
+        if unknown:
+            raise ConfigError(
+                f"{self.source}: unknown key '{self.path(unknown[0])}'"
+                f" (known keys here: {', '.join(sorted(self._used))})"
+            )
+
+
+def _describe(value: Any) -> str:
+    if value is None:
+        return "nothing (null)"
+    if isinstance(value, bool):
+        return f"boolean {value}"
+    if isinstance(value, str):
+        return f"string {value!r}"
+    if isinstance(value, (list, tuple)):
+        return f"a list of {len(value)} item(s) {list(value)!r}"
+    return f"{type(value).__name__} {value!r}"
+
+
+def _as_number(sec: Section, name: str, value: Any, positive: bool, non_negative: bool) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise sec.error(name, value, "a number")
+    x = float(value)
+    if not math.isfinite(x):
+        raise sec.error(name, value, "a finite number (not NaN or inf)")
+    if positive and x <= 0:
+        raise sec.error(name, value, "a number > 0")
+    if non_negative and x < 0:
+        raise sec.error(name, value, "a number >= 0")
+    return x
+
+
+def integer_ratio(numerator: float, denominator: float) -> int | None:
+    """``numerator / denominator`` if it is a whole number (to float precision), else None."""
+    ratio = numerator / denominator
+    n = round(ratio)
+    return n if n >= 1 and abs(ratio - n) <= _RATIO_TOLERANCE * max(1.0, ratio) else None
+
+
+# --------------------------------------------------------------------------- dataclasses
+@dataclass(frozen=True)
+class Geometry:
+    l0_mm: float
+    l1_mm: float
+    l2_mm: float
+    l3_mm: float
+    l4_mm: float
+    L_mm: float
+
+
+@dataclass(frozen=True)
+class KinematicsConfig:
+    s1: int                     # working mode sign of h = (q1 - q2) / 2
+    s3: int                     # working mode branch of q3
+    q3_row_length_mm: float     # normalisation of det(A)
+    fk_max_iterations: int
+    fk_tolerance_mm: float
+
+
+@dataclass(frozen=True)
+class Timing:
+    setpoint_period_s: float    # t_s
+    input_period_s: float       # T_S
+    accel_time_s: float         # dt
+    ticks_per_input: int        # u = T_S / t_s
+    ticks_per_accel: int        # dt / t_s
+
+    @property
+    def rate_hz(self) -> float:
+        return 1.0 / self.setpoint_period_s
+
+
+@dataclass(frozen=True)
+class Staircase:
+    """Deflection breakpoints, velocity levels and their a_max (one channel)."""
+    breakpoints: tuple[float, ...]
+    levels: tuple[float, ...]
+    a_max: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class CommandConfig:
+    staircase: Staircase        # Cartesian axes, mm/s and mm/s^2
+    hysteresis: float
+    twist_enabled: bool
+    twist: Staircase            # q4 channel, rad/s and rad/s^2
+
+
+@dataclass(frozen=True)
+class JointLimits:
+    position: tuple[tuple[float, float], ...]   # per axis q1..q4 (mm, mm, rad, rad)
+    max_velocity: tuple[float, ...]
+    max_acceleration: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class WorkspaceLimits:
+    l_ins_mm: tuple[float, float]
+    cone_axis: tuple[float, float, float]       # unit vector
+    cone_half_angle_rad: float
+    box_mm: tuple[tuple[float, float], ...] | None  # x, y, z intervals
+
+
+@dataclass(frozen=True)
+class Limits:
+    placeholder: bool
+    joints: JointLimits
+    workspace: WorkspaceLimits
+
+
+@dataclass(frozen=True)
+class WatchdogConfig:
+    det_warn: float
+    det_stop: float
+    kinematic_margin_mm: float
+    input_timeout_s: float
+    max_consecutive_overruns: int
+
+
+@dataclass(frozen=True)
+class RealtimeConfig:
+    enabled: bool
+    fifo_priority: int
+    cpu_affinity: tuple[int, ...]
+    lock_memory: bool
+    freeze_gc: bool
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    spin_margin_s: float
+    realtime: RealtimeConfig
+
+
+@dataclass(frozen=True)
+class AxisDrive:
+    name: str
+    node_id: int
+    counts_per_unit: float
+    sign: int
+    offset_counts: int
+
+
+@dataclass(frozen=True)
+class DrivesConfig:
+    feedback_period_s: float
+    heartbeat_producer_s: float
+    following_error_window: tuple[float, ...]   # axis units
+    velocity_feedforward: bool
+    sdo_timeout_s: float
+    state_timeout_s: float
+    axes: tuple[AxisDrive, ...]
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    interface: str
+    channel: str
+    bitrate: int
+
+
+@dataclass(frozen=True)
+class SimulatorConfig:
+    max_velocity: tuple[float, ...]
+    max_acceleration: tuple[float, ...]
+    bandwidth_hz: float
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    source: str
+    geometry: Geometry
+    kinematics: KinematicsConfig
+    timing: Timing
+    command: CommandConfig
+    initial_tip_mm: tuple[float, float, float]
+    limits: Limits
+    watchdog: WatchdogConfig
+    loop: LoopConfig
+    drives: DrivesConfig
+    bus: BusConfig
+    simulator: SimulatorConfig
+    warnings: tuple[str, ...] = ()
+
+    def with_rate(self, rate_hz: float) -> "RobotConfig":
+        """The same robot at another setpoint rate, T_S and dt kept; validated again."""
+        if not (isinstance(rate_hz, (int, float)) and math.isfinite(rate_hz) and rate_hz > 0):
+            raise ConfigError(f"--rate-hz: found {rate_hz!r}, expected a number > 0")
+        timing = _timing_from(
+            self.source, 1.0 / rate_hz, self.timing.input_period_s, self.timing.accel_time_s,
+            key="timing.setpoint_period_s (from --rate-hz)")
+        return dataclasses.replace(self, timing=timing)
+
+
+# --------------------------------------------------------------------------- parsing
+def _timing_from(source: str, t_s: float, T_S: float, dt: float, key: str) -> Timing:
+    u = integer_ratio(T_S, t_s)
+    if u is None:
+        raise ConfigError(
+            f"{source}: key 'timing.input_period_s': found T_S = {T_S} s with t_s = {t_s} s "
+            f"(ratio {T_S / t_s:.6g}), expected an integer multiple of {key}")
+    if not dt > T_S:
+        raise ConfigError(
+            f"{source}: key 'timing.accel_time_s': found dt = {dt} s, expected dt > T_S = {T_S} s "
+            "(seed Note 1)")
+    n_accel = integer_ratio(dt, t_s)
+    if n_accel is None:
+        raise ConfigError(
+            f"{source}: key 'timing.accel_time_s': found dt = {dt} s with t_s = {t_s} s, "
+            "expected an integer multiple of t_s (transitions end on a tick)")
+    return Timing(t_s, T_S, dt, u, n_accel)
+
+
+def _staircase(sec: Section, levels_key: str, a_key: str,
+               breakpoints: tuple[float, ...]) -> Staircase:
+    levels = sec.numbers(levels_key, len(breakpoints), positive=True, increasing=True)
+    a_max = sec.numbers(a_key, len(breakpoints), positive=True)
+    return Staircase(breakpoints, levels, a_max)
+
+
+def _parse_command(root: Section) -> CommandConfig:
+    sec = root.section("command")
+    breakpoints = sec.numbers("breakpoints", positive=True, increasing=True)
+    if not breakpoints:
+        raise sec.error("breakpoints", [], "at least one breakpoint")
+    if breakpoints[-1] > 1.0:
+        raise sec.error("breakpoints", list(breakpoints), "values in (0, 1]")
+    staircase = _staircase(sec, "levels_mm_s", "a_max_mm_s2", breakpoints)
+    hysteresis = sec.number("hysteresis", non_negative=True)
+    gaps = [b - a for a, b in zip((0.0,) + breakpoints, breakpoints)]
+    # A level is left downwards at |d| < breakpoint - hysteresis: that must stay above
+    # the breakpoint below, or two levels would overlap.
+    if hysteresis >= min(gaps):
+        raise sec.error("hysteresis", hysteresis,
+                        f"less than the smallest breakpoint gap ({min(gaps):g})")
+    tw = sec.section("twist")
+    twist = _staircase(tw, "levels_rad_s", "a_max_rad_s2", breakpoints)
+    enabled = tw.boolean("enabled")
+    tw.finish()
+    sec.finish()
+    return CommandConfig(staircase, hysteresis, enabled, twist)
+
+
+def _parse_limits(root: Section) -> Limits:
+    sec = root.section("limits")
+    placeholder = sec.boolean("placeholder")
+    j = sec.section("joints")
+    position = tuple(j.interval(k) for k in ("q1_mm", "q2_mm", "q3_rad", "q4_rad"))
+    joints = JointLimits(position, j.numbers("max_velocity", 4, positive=True),
+                         j.numbers("max_acceleration", 4, positive=True))
+    j.finish()
+    w = sec.section("workspace")
+    l_ins = w.interval("l_ins_mm")
+    if l_ins[0] <= 0:
+        raise w.error("l_ins_mm", list(l_ins), "0 < min < max")
+    axis = w.numbers("cone_axis", 3)
+    norm = math.sqrt(sum(c * c for c in axis))
+    if norm == 0:
+        raise w.error("cone_axis", list(axis), "a non-zero direction")
+    half = w.number("cone_half_angle_deg", positive=True)
+    if half >= 90:
+        raise w.error("cone_half_angle_deg", half, "an angle in (0, 90) degrees")
+    box = None
+    if w.has("box_mm"):
+        b = w.section("box_mm")
+        box = tuple(b.interval(k) for k in ("x", "y", "z"))
+        b.finish()
+    else:
+        w.raw("box_mm", None)
+    w.finish()
+    sec.finish()
+    workspace = WorkspaceLimits(l_ins, tuple(c / norm for c in axis), math.radians(half), box)
+    return Limits(placeholder, joints, workspace)
+
+
+def _parse_drives(root: Section) -> DrivesConfig:
+    sec = root.section("drives")
+    raw_axes = sec.raw("axes")
+    if not isinstance(raw_axes, list) or len(raw_axes) != len(AXIS_NAMES):
+        raise sec.error("axes", raw_axes, f"a list of exactly {len(AXIS_NAMES)} axes (q1..q4)")
+    axes = []
+    for i, item in enumerate(raw_axes):
+        a = Section(sec.source, f"{sec.path('axes')}[{i}]", item)
+        name = a.string("name")
+        if name != AXIS_NAMES[i]:
+            raise a.error("name", name, f"'{AXIS_NAMES[i]}' (axes are listed q1..q4 in order)")
+        axes.append(AxisDrive(name, a.integer("node_id", minimum=1),
+                              a.number("counts_per_unit", positive=True),
+                              a.integer("sign", choices=(-1, 1)), a.integer("offset_counts")))
+        if not axes[-1].node_id <= 127:
+            raise a.error("node_id", axes[-1].node_id, "a CANopen node id in 1..127")
+        a.finish()
+    ids = [ax.node_id for ax in axes]
+    if len(set(ids)) != len(ids):
+        raise sec.error("axes", ids, "distinct node ids")
+    drives = DrivesConfig(
+        sec.number("feedback_period_s", positive=True),
+        sec.number("heartbeat_producer_s", positive=True),
+        sec.numbers("following_error_window", 4, positive=True),
+        sec.boolean("velocity_feedforward"),
+        sec.number("sdo_timeout_s", positive=True),
+        sec.number("state_timeout_s", positive=True),
+        tuple(axes))
+    sec.finish()
+    return drives
+
+
+def parse_config(data: Any, source: str = "<config>") -> RobotConfig:
+    """Validate a parsed YAML document and build a :class:`RobotConfig`."""
+    root = Section(source, "", data)
+
+    g = root.section("geometry")
+    geometry = Geometry(*(g.number(k, positive=True) for k in
+                          ("l0_mm", "l1_mm", "l2_mm", "l3_mm", "l4_mm", "L_mm")))
+    g.finish()
+
+    k = root.section("kinematics")
+    wm = k.section("working_mode")
+    kin = KinematicsConfig(wm.integer("s1", choices=(-1, 1)), wm.integer("s3", choices=(-1, 1)),
+                           k.number("q3_row_length_mm", positive=True),
+                           k.integer("fk_max_iterations", minimum=1),
+                           k.number("fk_tolerance_mm", positive=True))
+    wm.finish()
+    k.finish()
+
+    t = root.section("timing")
+    timing = _timing_from(source, t.number("setpoint_period_s", positive=True),
+                          t.number("input_period_s", positive=True),
+                          t.number("accel_time_s", positive=True),
+                          key="timing.setpoint_period_s")
+    t.finish()
+
+    command = _parse_command(root)
+    tip = root.numbers("initial_tip_mm", 3)
+    limits = _parse_limits(root)
+
+    w = root.section("watchdog")
+    watchdog = WatchdogConfig(w.number("det_warn", positive=True), w.number("det_stop", positive=True),
+                              w.number("kinematic_margin_mm", non_negative=True),
+                              w.number("input_timeout_s", positive=True),
+                              w.integer("max_consecutive_overruns", minimum=1))
+    if not watchdog.det_stop < watchdog.det_warn:
+        raise w.error("det_stop", watchdog.det_stop, f"less than watchdog.det_warn ({watchdog.det_warn})")
+    w.finish()
+
+    lp = root.section("loop")
+    rt = lp.section("realtime")
+    cpus = rt.raw("cpu_affinity")
+    if not isinstance(cpus, list) or any(isinstance(c, bool) or not isinstance(c, int) or c < 0
+                                         for c in cpus):
+        raise rt.error("cpu_affinity", cpus, "a list of CPU numbers (integers >= 0)")
+    realtime = RealtimeConfig(rt.boolean("enabled"), rt.integer("fifo_priority", minimum=1),
+                              tuple(cpus), rt.boolean("lock_memory"), rt.boolean("freeze_gc"))
+    if realtime.fifo_priority > 99:
+        raise rt.error("fifo_priority", realtime.fifo_priority, "a SCHED_FIFO priority in 1..99")
+    rt.finish()
+    loop = LoopConfig(lp.number("spin_margin_s", non_negative=True), realtime)
+    if loop.spin_margin_s >= timing.setpoint_period_s:
+        raise lp.error("spin_margin_s", loop.spin_margin_s,
+                       f"less than the setpoint period t_s = {timing.setpoint_period_s} s")
+    lp.finish()
+
+    drives = _parse_drives(root)
+
+    b = root.section("bus")
+    bus = BusConfig(b.string("interface"), str(b.raw("channel")), b.integer("bitrate", minimum=1))
+    b.finish()
+
+    s = root.section("simulator")
+    simulator = SimulatorConfig(s.numbers("max_velocity", 4, positive=True),
+                                s.numbers("max_acceleration", 4, positive=True),
+                                s.number("bandwidth_hz", positive=True))
+    s.finish()
+    root.finish()
+
+    cfg = RobotConfig(source, geometry, kin, timing, command, tip, limits, watchdog, loop,
+                      drives, bus, simulator)
+    return dataclasses.replace(cfg, warnings=tuple(config_warnings(cfg)))
+
+
+def config_warnings(cfg: RobotConfig) -> list[str]:
+    """Legal but noteworthy settings: level changes that a_max cannot make within dt."""
+    out = []
+    dt = cfg.timing.accel_time_s
+    channels = [("command", "mm/s", cfg.command.staircase)]
+    if cfg.command.twist_enabled:
+        channels.append(("command.twist", "rad/s", cfg.command.twist))
+    for name, unit, st in channels:
+        for v_from, v_to, a_lim in level_transitions(st):
+            # Delta v = a_max * dt needs zero ramp time, i.e. unbounded jerk.
+            if abs(v_to - v_from) >= a_lim * dt * (1 - 1e-12):
+                out.append(
+                    f"{cfg.source}: {name}: the change {v_from:g} -> {v_to:g} {unit} cannot be made "
+                    f"with a_max = {a_lim:g} and bounded jerk within dt = {dt:g} s (less than {a_lim * dt:g} {unit}); "
+                    "the smoother stretches that transition beyond dt")
+    if cfg.limits.placeholder:
+        out.append(f"{cfg.source}: limits.placeholder is true: the joint and workspace limits are "
+                   "placeholders, not the real robot's")
+    return out
+
+
+def level_transitions(st: Staircase) -> list[tuple[float, float, float]]:
+    """Every (v_from, v_to, a_limit) pair of distinct signed levels, 0 included.
+
+    The limit of a transition is the larger a_max of its two levels (level 0 has none).
+    """
+    signed = [(0.0, 0.0)] + [(s * v, a) for v, a in zip(st.levels, st.a_max) for s in (1, -1)]
+    return [(v0, v1, max(a0, a1)) for v0, a0 in signed for v1, a1 in signed if v0 != v1]
+
+
+def load_config(path: str | Path | None = None) -> RobotConfig:
+    """Load and validate ``path`` (default ``config/robot.yaml``)."""
+    p = Path(path) if path is not None else DEFAULT_CONFIG_PATH
+    return parse_config(load_yaml_file(p), source=str(p))
+
+
+def config_as_dict(cfg: RobotConfig) -> dict:
+    """The validated configuration as plain data (for printing and summaries)."""
+    return dataclasses.asdict(cfg)
