@@ -1,0 +1,191 @@
+"""Configuration: the shipped file loads, and every class of error is refused by key."""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import pytest
+import yaml
+
+from athena_hil import config as C
+from athena_hil.cli import main
+
+
+@pytest.fixture(scope="module")
+def raw() -> dict:
+    return yaml.safe_load(C.DEFAULT_CONFIG_PATH.read_text())
+
+
+def _refused(raw: dict, edit, *needles: str) -> str:
+    data = copy.deepcopy(raw)
+    edit(data)
+    with pytest.raises(C.ConfigError) as info:
+        C.parse_config(data, source="robot-test.yaml")
+    msg = str(info.value)
+    assert msg.startswith("robot-test.yaml: "), msg
+    for needle in needles:
+        assert needle in msg, f"{needle!r} not in {msg!r}"
+    return msg
+
+
+def test_shipped_config_has_the_seed_values():
+    cfg = C.load_config()
+    g = cfg.geometry
+    assert (g.l0_mm, g.l1_mm, g.l2_mm, g.l3_mm, g.l4_mm, g.L_mm) == (300, 200, 150, 170, 50, 400)
+    t = cfg.timing
+    assert (t.setpoint_period_s, t.input_period_s, t.accel_time_s) == (0.01, 0.1, 0.25)
+    assert t.ticks_per_input == 10 and t.ticks_per_accel == 25
+    assert cfg.command.staircase.levels == (5.0, 10.0)
+    assert cfg.command.staircase.a_max == (30.0, 60.0)
+    assert cfg.initial_tip_mm == (200.0, 150.0, -100.0)
+    assert (cfg.kinematics.s1, cfg.kinematics.s3) == (1, 1)
+    assert cfg.limits.placeholder is True
+    assert math.isclose(sum(c * c for c in cfg.limits.workspace.cone_axis), 1.0)
+
+
+def test_placeholder_and_infeasible_level_changes_are_warnings_naming_the_pair():
+    cfg = C.load_config()
+    assert any("placeholder" in w for w in cfg.warnings)
+    # A reversal -10 -> +10 mm/s needs 20 mm/s within dt = 0.25 s at 60 mm/s^2: impossible.
+    assert any("-10 -> 10 mm/s" in w for w in cfg.warnings)
+    # 0 -> 10 is feasible and must not be flagged.
+    assert not any(" 0 -> 10 mm/s" in w for w in cfg.warnings)
+
+
+@pytest.mark.parametrize("section,key", [
+    ("geometry", "l2_mm"), ("timing", "accel_time_s"), ("command", "levels_mm_s"),
+    ("watchdog", "det_stop"), ("drives", "axes"), ("bus", "bitrate"),
+])
+def test_missing_key_is_named(raw, section, key):
+    _refused(raw, lambda d: d[section].pop(key), f"'{section}.{key}' is missing")
+
+
+def test_missing_section_is_named(raw):
+    _refused(raw, lambda d: d.pop("limits"), "'limits' is missing")
+
+
+@pytest.mark.parametrize("path,bad,expected", [
+    (("geometry", "l1_mm"), "200", "expected a number"),
+    (("timing", "setpoint_period_s"), True, "expected a number"),
+    (("kinematics", "fk_max_iterations"), 2.5, "expected an integer"),
+    (("loop", "realtime", "enabled"), "yes", "expected true or false"),
+    (("geometry",), [1, 2], "expected a mapping"),
+])
+def test_wrong_type_is_named(raw, path, bad, expected):
+    def edit(d):
+        node = d
+        for p in path[:-1]:
+            node = node[p]
+        node[path[-1]] = bad
+    _refused(raw, edit, ".".join(path), expected)
+
+
+@pytest.mark.parametrize("value", [[200, 150], [200, 150, -100, 1]])
+def test_list_of_wrong_length(raw, value):
+    _refused(raw, lambda d: d.__setitem__("initial_tip_mm", value),
+             "'initial_tip_mm'", "exactly 3 numbers")
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), -float("inf")])
+def test_nan_and_inf_refused(raw, value):
+    _refused(raw, lambda d: d["geometry"].__setitem__("l3_mm", value),
+             "geometry.l3_mm", "finite")
+    _refused(raw, lambda d: d["limits"]["joints"]["max_velocity"].__setitem__(2, value),
+             "limits.joints.max_velocity[2]", "finite")
+
+
+@pytest.mark.parametrize("path", [("geometry", "L_mm"), ("timing", "input_period_s"),
+                                  ("drives", "heartbeat_producer_s")])
+@pytest.mark.parametrize("value", [0, -1.0])
+def test_non_positive_lengths_and_times(raw, path, value):
+    _refused(raw, lambda d: d[path[0]].__setitem__(path[1], value), ".".join(path), "> 0")
+
+
+def test_input_period_not_integer_multiple(raw):
+    _refused(raw, lambda d: d["timing"].__setitem__("input_period_s", 0.105),
+             "timing.input_period_s", "integer multiple")
+
+
+def test_float_ratio_that_is_an_integer_is_accepted(raw):
+    data = copy.deepcopy(raw)
+    data["timing"].update(setpoint_period_s=0.001, input_period_s=0.1, accel_time_s=0.25)
+    t = C.parse_config(data).timing
+    assert (t.ticks_per_input, t.ticks_per_accel) == (100, 250)
+
+
+@pytest.mark.parametrize("dt", [0.1, 0.05])
+def test_accel_time_must_exceed_input_period(raw, dt):
+    _refused(raw, lambda d: d["timing"].__setitem__("accel_time_s", dt),
+             "timing.accel_time_s", "dt > T_S", "Note 1")
+
+
+def test_accel_time_must_be_whole_ticks(raw):
+    _refused(raw, lambda d: d["timing"].__setitem__("accel_time_s", 0.255),
+             "timing.accel_time_s", "integer multiple of t_s")
+
+
+@pytest.mark.parametrize("key,value", [("levels_mm_s", [10.0, 5.0]), ("levels_mm_s", [5.0, 5.0]),
+                                       ("breakpoints", [0.6, 0.1])])
+def test_levels_and_breakpoints_strictly_increasing(raw, key, value):
+    _refused(raw, lambda d: d["command"].__setitem__(key, value), f"command.{key}",
+             "strictly increasing")
+
+
+def test_breakpoint_beyond_full_deflection(raw):
+    _refused(raw, lambda d: d["command"].__setitem__("breakpoints", [0.1, 1.2]),
+             "command.breakpoints", "(0, 1]")
+
+
+def test_hysteresis_wider_than_a_level_band(raw):
+    _refused(raw, lambda d: d["command"].__setitem__("hysteresis", 0.1),
+             "command.hysteresis", "smallest breakpoint gap")
+
+
+def test_unknown_key_is_refused(raw):
+    _refused(raw, lambda d: d["geometry"].__setitem__("l5_mm", 3.0),
+             "unknown key 'geometry.l5_mm'")
+
+
+def test_interval_order_and_axes(raw):
+    _refused(raw, lambda d: d["limits"]["joints"].__setitem__("q1_mm", [100.0, 0.0]),
+             "limits.joints.q1_mm", "min < max")
+    _refused(raw, lambda d: d["drives"]["axes"][1].__setitem__("node_id", 1),
+             "drives.axes", "distinct node ids")
+    _refused(raw, lambda d: d["drives"]["axes"][2].__setitem__("sign", 0),
+             "drives.axes[2].sign", "one of [-1, 1]")
+
+
+def test_with_rate_revalidates(raw):
+    cfg = C.parse_config(copy.deepcopy(raw))
+    fast = cfg.with_rate(1000.0)
+    assert fast.timing.ticks_per_input == 100 and fast.timing.input_period_s == 0.1
+    with pytest.raises(C.ConfigError, match="integer multiple"):
+        cfg.with_rate(30.0)
+    with pytest.raises(C.ConfigError, match="rate-hz"):
+        cfg.with_rate(float("nan"))
+
+
+def test_yaml_syntax_error_has_line_and_column(tmp_path):
+    bad = tmp_path / "robot.yaml"
+    bad.write_text("geometry:\n  l0_mm: [300\n  l1_mm: 200\n")
+    with pytest.raises(C.ConfigError, match=r"robot.yaml: YAML syntax error at line \d+, column \d+"):
+        C.load_config(bad)
+
+
+def test_check_config_cli_exit_codes(tmp_path, capsys):
+    assert main(["check-config", str(C.DEFAULT_CONFIG_PATH)]) == 0
+    out, err = capsys.readouterr()
+    assert "u_ticks_per_input: 10" in out and "OK" in err
+
+    data = yaml.safe_load(C.DEFAULT_CONFIG_PATH.read_text())
+    data["geometry"]["l1_mm"] = "two hundred"
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump(data))
+    assert main(["check-config", str(bad)]) == 2
+    out, err = capsys.readouterr()
+    assert "geometry.l1_mm" in err and "expected a number" in err
+    assert "Traceback" not in err
+
+    assert main(["check-config", str(tmp_path / "missing.yaml")]) == 2
+    assert "file not found" in capsys.readouterr().err
