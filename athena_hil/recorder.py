@@ -1,0 +1,253 @@
+"""Run recorder: every cycle to disk, never blocking the loop, nothing lost.
+
+The loop hands each row (a tuple of floats/ints/str) to :meth:`Recorder.record`,
+which pickles it (about 1 µs) and appends it to a non-blocking pipe to a writer
+*process*.  The writer formats CSV with ``repr`` floats (bit-exact on reading
+back) and flushes after every batch it reads.  A separate process keeps the
+formatting and the file I/O off the loop's GIL, and makes the recording
+survive a SIGKILL of the loop: what reached the pipe is written when the
+writer sees end-of-file.  If the pipe is full, rows wait in memory and go out
+on the next cycle; they are never dropped.
+
+A failure of the writer (a full disk, a vanished directory) is reported by
+:attr:`Recorder.error` so the watchdog can stop the robot.
+"""
+
+from __future__ import annotations
+
+import csv
+import errno
+import json
+import os
+import pickle
+import struct
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+_LENGTH = struct.Struct("<I")
+_MAX_FRAME = 1 << 20
+
+
+class RecorderError(RuntimeError):
+    """The run directory cannot be used, or the writer failed."""
+
+
+@dataclass(frozen=True)
+class StreamSpec:
+    """One CSV file of the run: its file name and header."""
+    filename: str
+    columns: tuple[str, ...]
+
+
+def prepare_run_dir(path: Path) -> Path:
+    """Create ``path`` for a new run; refuse an existing non-empty directory (never overwrite)."""
+    path = Path(path)
+    if path.exists():
+        if not path.is_dir():
+            raise RecorderError(f"run directory {path} exists and is not a directory")
+        if any(path.iterdir()):
+            raise RecorderError(f"run directory {path} already holds a run; choose another --out "
+                                "(runs are never overwritten)")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise RecorderError(f"cannot create run directory {path}: {exc.strerror}") from None
+    return path
+
+
+class Recorder:
+    """Streams rows to CSV files in ``run_dir`` through a writer process."""
+
+    def __init__(self, run_dir: Path, streams: Sequence[StreamSpec]):
+        self.run_dir = Path(run_dir)
+        self.streams = tuple(streams)
+        self.rows_recorded = [0] * len(self.streams)
+        self._pending = bytearray()
+        self._error: str | None = None
+        read_fd, self._write_fd = os.pipe()
+        spec = json.dumps({"run_dir": str(self.run_dir),
+                           "streams": [[s.filename, list(s.columns)] for s in self.streams]})
+        try:
+            self._proc = subprocess.Popen(
+                [sys.executable, "-m", "athena_hil.recorder", spec, str(read_fd)],
+                pass_fds=(read_fd,), stdout=subprocess.PIPE, stdin=subprocess.DEVNULL,
+                start_new_session=True)  # Ctrl-C goes to the loop, which then closes us
+        finally:
+            os.close(read_fd)
+        os.set_blocking(self._write_fd, False)
+        os.set_blocking(self._proc.stdout.fileno(), False)
+        self._status = b""
+
+    @property
+    def error(self) -> str | None:
+        """A writer failure (e.g. disk full), or None.  Cheap; the loop polls it each cycle."""
+        if self._error is None:
+            self._read_status()
+        return self._error
+
+    def record(self, stream: int, row: tuple) -> None:
+        """Queue one row of stream ``stream``; never blocks."""
+        frame = pickle.dumps((stream, row), protocol=pickle.HIGHEST_PROTOCOL)
+        self._pending += _LENGTH.pack(len(frame))
+        self._pending += frame
+        self.rows_recorded[stream] += 1
+        self._push()
+
+    def _push(self) -> None:
+        if not self._pending:
+            return
+        try:
+            n = os.write(self._write_fd, self._pending)
+        except BlockingIOError:
+            return  # pipe full: keep the rows, try on the next cycle
+        except BrokenPipeError:
+            self._error = self._error or "recorder writer process died"
+            return
+        del self._pending[:n]
+
+    def _read_status(self) -> None:
+        try:
+            chunk = self._proc.stdout.read()
+        except (BlockingIOError, ValueError):
+            chunk = None
+        if chunk:
+            self._status += chunk
+            for line in self._status.split(b"\n"):
+                if line.startswith(b"error "):
+                    self._error = line[6:].decode(errors="replace")
+        if self._error is None and self._proc.poll() is not None:
+            self._error = f"recorder writer process exited early (code {self._proc.returncode})"
+
+    def close(self, timeout_s: float = 30.0) -> dict:
+        """Flush everything, stop the writer, and return rows written per file."""
+        os.set_blocking(self._write_fd, True)
+        try:
+            if self._pending:
+                os.write(self._write_fd, self._pending)
+                self._pending.clear()
+        except BrokenPipeError:
+            pass
+        os.close(self._write_fd)
+        try:
+            out, _ = self._proc.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            out, _ = self._proc.communicate()
+        self._status += out or b""
+        written = [0] * len(self.streams)
+        for line in self._status.split(b"\n"):
+            if line.startswith(b"error ") and self._error is None:
+                self._error = line[6:].decode(errors="replace")
+            elif line.startswith(b"written "):
+                written = json.loads(line[8:])
+        return {"rows_recorded": list(self.rows_recorded), "rows_written": written,
+                "records_lost": sum(self.rows_recorded) - sum(written), "error": self._error}
+
+
+def read_csv_rows(path: Path, required: Sequence[str]) -> tuple[list[str], list[dict[str, str]]]:
+    """Read a recorded CSV; a missing file, missing columns or a ragged row raise RecorderError.
+
+    The last line of a run killed mid-write may be cut short; such a trailing
+    partial line is dropped (it is reported in the error only if it is not last).
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise RecorderError(f"{path}: file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise RecorderError(f"{path}: cannot read: {exc}") from None
+    lines = text.splitlines()
+    if not lines:
+        raise RecorderError(f"{path}: empty file, expected a header row")
+    if not text.endswith("\n"):
+        lines = lines[:-1]  # a cut-short last line from a killed run
+    reader = csv.reader(lines)
+    header = next(reader, None) or []
+    missing = [c for c in required if c not in header]
+    if missing:
+        raise RecorderError(f"{path}: not a run record: missing column(s) {', '.join(missing)}")
+    rows = []
+    for line_no, values in enumerate(reader, start=2):
+        if len(values) != len(header):
+            raise RecorderError(f"{path}: line {line_no}: {len(values)} values, expected {len(header)}")
+        rows.append(dict(zip(header, values)))
+    return header, rows
+
+
+# --------------------------------------------------------------------------- writer process
+def _format(value) -> str:
+    if isinstance(value, float):
+        return repr(value)
+    return str(value)
+
+
+def _writer_main(spec_json: str, read_fd: int) -> int:
+    spec = json.loads(spec_json)
+    run_dir = Path(spec["run_dir"])
+    files = []
+    written = []
+    status = sys.stdout
+
+    def fail(message: str) -> None:
+        status.write(f"error {message}\n")
+        status.flush()
+
+    try:
+        for filename, columns in spec["streams"]:
+            f = open(run_dir / filename, "x", encoding="utf-8", newline="")
+            f.write(",".join(columns) + "\n")
+            f.flush()
+            files.append(f)
+            written.append(0)
+    except OSError as exc:
+        fail(f"cannot create {exc.filename}: {exc.strerror}")
+        return 1
+
+    source = os.fdopen(read_fd, "rb", buffering=0)
+    buffer = bytearray()
+    ok = True
+    while True:
+        chunk = source.read(1 << 16)
+        if chunk:
+            buffer += chunk
+        lines_by_file: dict[int, list[str]] = {}
+        offset = 0
+        while len(buffer) - offset >= _LENGTH.size:
+            (n,) = _LENGTH.unpack_from(buffer, offset)
+            if n > _MAX_FRAME:
+                fail(f"corrupt recorder frame of {n} bytes")
+                return 1
+            if len(buffer) - offset - _LENGTH.size < n:
+                break
+            stream, row = pickle.loads(bytes(buffer[offset + _LENGTH.size: offset + _LENGTH.size + n]))
+            offset += _LENGTH.size + n
+            lines_by_file.setdefault(stream, []).append(",".join(map(_format, row)))
+        del buffer[:offset]
+        if ok:
+            try:
+                for stream, lines in lines_by_file.items():
+                    files[stream].write("\n".join(lines) + "\n")
+                    files[stream].flush()
+                    written[stream] += len(lines)
+            except OSError as exc:
+                ok = False
+                what = "disk full" if exc.errno == errno.ENOSPC else exc.strerror
+                fail(f"writing {files[stream].name}: {what}")
+        if not chunk:
+            break
+    for f in files:
+        try:
+            f.close()
+        except OSError:
+            pass
+    status.write("written " + json.dumps(written) + "\n")
+    status.flush()
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(_writer_main(sys.argv[1], int(sys.argv[2])))
