@@ -523,14 +523,19 @@ def config_warnings(cfg: RobotConfig) -> list[str]:
     channels = [("command", "mm/s", cfg.command.staircase)]
     if cfg.command.twist_enabled:
         channels.append(("command.twist", "rad/s", cfg.command.twist))
+    # The smoother's own planner decides (one implementation of the transition rules);
+    # imported here because smoothing imports this module.
+    from .smoothing import plan_transition
+
     for name, unit, st in channels:
         for v_from, v_to, a_lim in level_transitions(st):
-            # Delta v = a_max * dt needs zero ramp time, i.e. unbounded jerk.
-            if abs(v_to - v_from) >= a_lim * dt * (1 - 1e-12):
+            plan = plan_transition(v_from, 0.0, v_to, a_lim, cfg.timing.ticks_per_accel,
+                                   cfg.timing.setpoint_period_s)
+            if plan.stretched:
                 out.append(
                     f"{cfg.source}: {name}: the change {v_from:g} -> {v_to:g} {unit} cannot be made "
-                    f"with a_max = {a_lim:g} and bounded jerk within dt = {dt:g} s (less than {a_lim * dt:g} {unit}); "
-                    "the smoother stretches that transition beyond dt")
+                    f"with a_max = {a_lim:g} and bounded jerk within dt = {dt:g} s (needs |dv| < {a_lim * dt:g} {unit}); "
+                    f"the smoother stretches that transition to {plan.ticks} ticks ({plan.duration_s:g} s)")
     if cfg.limits.placeholder:
         out.append(f"{cfg.source}: limits.placeholder is true: the joint and workspace limits are "
                    "placeholders, not the real robot's")

@@ -6,26 +6,32 @@ from .config import RobotConfig, level_transitions
 
 
 def derived_values(cfg: RobotConfig) -> dict:
-    """Sampling ratios and the per-transition plan quantities of the level staircase."""
+    """Sampling ratios and the planned transition between every pair of levels.
+
+    The plans come from :func:`athena_hil.smoothing.plan_transition`, the same
+    function the smoother runs, so this table is what the robot will do.
+    """
+    from .smoothing import plan_transition
+
     t = cfg.timing
-    dt = t.accel_time_s
-    transitions = []
-    for v_from, v_to, a_lim in level_transitions(cfg.command.staircase):
-        dv = abs(v_to - v_from)
-        if dv >= a_lim * dt:
-            kind, jerk = "stretched beyond dt (a_max too small)", None
-        elif dv <= a_lim * dt / 2:
-            # Triangle: the peak a_p = 2 dv / dt is below a_max; jerk = a_p / (dt / 2).
-            kind, jerk = "no constant-acceleration phase (peak below a_max)", 4 * dv / dt**2
-        else:
-            t_const = 2 * dv / a_lim - dt           # seed Eq. 7
-            kind, jerk = "seed Eq. 7", a_lim / ((dt - t_const) / 2)
-        transitions.append({"from_mm_s": v_from, "to_mm_s": v_to, "a_limit_mm_s2": a_lim,
-                            "kind": kind, "jerk_mm_s3": jerk})
-    return {
+    channels = [("transitions", "mm", cfg.command.staircase)]
+    if cfg.command.twist_enabled:
+        channels.append(("twist_transitions", "rad", cfg.command.twist))
+    out = {
         "rate_hz": t.rate_hz,
         "input_rate_hz": 1.0 / t.input_period_s,
         "u_ticks_per_input": t.ticks_per_input,
         "ticks_per_accel": t.ticks_per_accel,
-        "transitions": transitions,
     }
+    for key, unit, st in channels:
+        rows = []
+        for v_from, v_to, a_lim in level_transitions(st):
+            plan = plan_transition(v_from, 0.0, v_to, a_lim, t.ticks_per_accel, t.setpoint_period_s)
+            rows.append({f"from_{unit}_s": v_from, f"to_{unit}_s": v_to,
+                         f"a_limit_{unit}_s2": a_lim, "kind": plan.kind,
+                         "duration_s": plan.ticks * t.setpoint_period_s,
+                         f"peak_a_{unit}_s2": plan.peak_a, f"jerk_{unit}_s3": plan.jerk,
+                         "t_ramp_up_s": plan.t_ramp_up_s, "t_const_s": plan.t_const_s,
+                         "t_ramp_down_s": plan.t_ramp_down_s})
+        out[key] = rows
+    return out
