@@ -20,6 +20,7 @@ or a value that is not a number is not a deflection: it maps to 0 and is counted
 from __future__ import annotations
 
 import math
+from numbers import Real
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -127,10 +128,8 @@ class CommandMapper:
         clamped = []
         bad = []
         for raw in (tuple(deflection) + (0.0,)) if n == 3 else deflection:
-            try:
-                d = float(raw) if not isinstance(raw, bool) else math.nan
-            except (TypeError, ValueError):
-                d = math.nan
+            # A string or bool is not a reading; numpy scalars are numbers.Real.
+            d = math.nan if isinstance(raw, bool) or not isinstance(raw, Real) else float(raw)
             if not math.isfinite(d):
                 self.nan_count += 1
                 clean.append(0.0)

@@ -1,0 +1,340 @@
+"""The online S-curve generator: seed Eq. 7/8, feasibility rules, continuity, limits, timing, drift."""
+
+from __future__ import annotations
+
+import math
+import struct
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from athena_hil.config import load_config
+from athena_hil.smoothing import (
+    STRETCH_JERK_FACTOR, AxisSmoother, Smoother, max_speed_to_stop_within, plan_transition,
+    stopping_distance,
+)
+
+T_S = 0.01
+N_DT = 25
+DT = N_DT * T_S
+EPS = 1e-9
+
+
+# --------------------------------------------------------------------- the seed's formulas
+def eq7(dv, a_max, dt):
+    """Seed Eq. 7 as printed."""
+    t_act = (2 * dv - dt * a_max) / a_max
+    return (dt - t_act) / 2, t_act, (dt - t_act) / 2
+
+
+def eq8(dv, a0, a_max, dt):
+    """Seed Eq. 8 as printed: (t_ru, t_act, t_rd)."""
+    den = a0 ** 2 - 2 * a0 * a_max + 2 * a_max ** 2
+    t_ru = 2 * (a0 - a_max) * (dv - dt * a_max) / den
+    t_act = (dt * (a0 ** 2 - 2 * a_max ** 2) - 2 * dv * (a0 - 2 * a_max)) / den
+    t_star = 2 * a0 * (dt * a_max - dv) / den
+    return t_ru, t_act, t_ru + t_star
+
+
+@pytest.mark.parametrize("dv, a_max", [(5, 30), (10, 60), (7, 30), (4, 30), (-5, 30), (-12, 60)])
+def test_eq7_time_parameters(dv, a_max):
+    plan = plan_transition(1.0, 0.0, 1.0 + dv, a_max, N_DT, T_S)
+    assert plan.kind == "eq7"
+    assert plan.ticks == N_DT
+    expected = eq7(abs(dv), a_max, DT)
+    assert (plan.t_ramp_up_s, plan.t_const_s, plan.t_ramp_down_s) == pytest.approx(expected, abs=1e-12)
+    assert plan.peak_a == math.copysign(a_max, dv)
+    assert plan.jerk == pytest.approx(a_max / expected[0])
+
+
+@pytest.mark.parametrize("v0, a0, v1, a_max", [
+    (1.75, 30.0, 7.0, 30.0),        # accelerating toward a higher target, a0 at the old hold
+    (1.0, 10.0, 12.0, 60.0),
+    (2.0, -15.0, 10.0, 60.0),       # a0 against the direction of dv
+    (-1.0, -20.0, -12.0, 60.0),     # mirrored: negative dv, negative a0
+    (3.0, 25.0, -6.0, 60.0),        # negative dv with positive a0
+])
+def test_eq8_time_parameters(v0, a0, v1, a_max):
+    plan = plan_transition(v0, a0, v1, a_max, N_DT, T_S)
+    assert plan.kind == "eq8"
+    s = math.copysign(1.0, plan.peak_a)
+    # Eq. 8 is printed for a peak of +a_max: apply it in the mirrored frame.
+    t_ru, t_act, t_rd = eq8(s * (v1 - v0), s * a0, a_max, DT)
+    assert min(t_ru, t_act, t_rd) >= 0
+    assert (plan.t_ramp_up_s, plan.t_const_s, plan.t_ramp_down_s) == pytest.approx((t_ru, t_act, t_rd), abs=1e-12)
+    # Same jerk magnitude on both ramps (what Eq. 8 implies).
+    assert abs(plan.peak_a - a0) == pytest.approx(plan.jerk * plan.t_ramp_up_s, abs=1e-9)
+    assert a_max == pytest.approx(plan.jerk * plan.t_ramp_down_s)
+
+
+def test_eq8_reduces_to_eq7_at_zero_a0():
+    assert eq8(5.0, 0.0, 30.0, DT) == pytest.approx(eq7(5.0, 30.0, DT))
+
+
+def test_eq8_derivation_reaches_dv_in_dt():
+    """Independent check of the printed Eq. 8: integrate its trapezoid and get dv back."""
+    for dv, a0, am in [(8.0, 20.0, 60.0), (10.0, -30.0, 60.0), (6.0, 30.0, 30.0)]:
+        t_ru, t_act, t_rd = eq8(dv, a0, am, DT)
+        area = (a0 + am) / 2 * t_ru + am * t_act + am / 2 * t_rd
+        assert area == pytest.approx(dv, abs=1e-12)
+        assert t_ru + t_act + t_rd == pytest.approx(DT, abs=1e-12)
+
+
+# --------------------------------------------------------------------- invariant harness
+def run(axis_events, total_ticks, accel_ticks=N_DT, period=T_S, p0=0.0):
+    """Drive one AxisSmoother; ``axis_events`` maps tick -> (v_target, a_max).
+
+    Returns the samples (p, v, a) for ticks 0..total_ticks and the plans with their start tick.
+    """
+    ax = AxisSmoother(p0, accel_ticks, period)
+    samples = [(ax.p, ax.v, ax.a)]
+    plans = []
+    for k in range(total_ticks):
+        if k in axis_events:
+            before = ax.plan
+            ax.set_target(*axis_events[k])
+            if ax.plan is not None and ax.plan is not before:
+                plans.append((k, ax.plan))
+        samples.append(ax.step())
+    return samples, plans
+
+
+def check_invariants(samples, plans, period=T_S):
+    """Every invariant of the issue over one run."""
+    active = [None] * len(samples)
+    for idx, (k0, plan) in enumerate(plans):
+        end = plans[idx + 1][0] if idx + 1 < len(plans) else None
+        last = k0 + plan.ticks
+        for k in range(k0 + 1, min(last, end) + 1 if end is not None else last + 1):
+            if k < len(active):
+                active[k] = (k0, plan)
+        # Reached exactly at plan.ticks after the sample, unless replanned first.
+        if (end is None or end >= last) and last < len(samples):
+            assert samples[last][1] == plan.v_target
+            assert samples[last][2] == 0.0
+    for k in range(1, len(samples)):
+        (p0, v0, a0), (p1, v1, a1) = samples[k - 1], samples[k]
+        cur = active[k]
+        if cur is None:
+            assert a1 == 0.0 and a0 == 0.0 and v1 == v0
+            if v1 == 0.0:
+                assert p1 == p0                     # bit for bit at rest
+            continue
+        plan = cur[1]
+        a_lim = plan.a_limit
+        assert abs(a1) <= a_lim * (1 + EPS) + EPS
+        assert abs(v1 - v0) <= a_lim * period * (1 + EPS) + EPS
+        assert abs(a1 - a0) <= plan.jerk * period * (1 + 1e-7) + 1e-9
+        # Position: increments agree with the trapezoid of v to the cubic's error bound.
+        assert abs((p1 - p0) - 0.5 * (v0 + v1) * period) <= plan.jerk * period ** 3 / 12 + 1e-9
+
+
+@pytest.mark.parametrize("events", [
+    {10: (5.0, 30.0), 70: (0.0, 30.0)},                     # Table 1 x
+    {0: (5.0, 30.0), 10: (10.0, 60.0), 50: (0.0, 60.0)},     # Table 1 z (stage 7 mid-transition)
+    {0: (10.0, 60.0), 40: (-10.0, 60.0), 90: (0.0, 60.0)},   # reversal: stretched
+    {0: (-5.0, 30.0), 13: (5.0, 30.0), 27: (0.0, 30.0)},     # reversal mid-transition
+    {0: (10.0, 60.0), 12: (5.0, 30.0), 17: (0.0, 30.0)},     # gentler level while steeper runs
+])
+def test_invariants_on_named_sequences(events):
+    samples, plans = run(events, 200)
+    check_invariants(samples, plans)
+    assert samples[-1][1] == 0.0 and samples[-1][2] == 0.0
+
+
+def test_target_reached_exactly_dt_after_input_sample():
+    samples, plans = run({10: (5.0, 30.0)}, 60)
+    assert [k for k, (p, v, a) in enumerate(samples) if v == 5.0][0] == 10 + N_DT
+    assert all(v != 5.0 for p, v, a in samples[:10 + N_DT])
+    assert samples[10 + N_DT][2] == 0.0
+
+
+def test_too_little_dv_no_hold_lower_peak_still_dt():
+    # Table 1 stage 7: 0 -> 5 started 0.1 s earlier (a = 30 in its hold), then 10.
+    ax = AxisSmoother(0.0, N_DT, T_S)
+    ax.set_target(5.0, 30.0)
+    for _ in range(10):
+        ax.step()
+    assert ax.a == pytest.approx(30.0)
+    ax.set_target(10.0, 60.0)
+    plan = ax.plan
+    assert plan.kind == "no-hold" and plan.t_const_s == 0.0
+    assert plan.ticks == N_DT
+    assert 30.0 < plan.peak_a < 60.0
+    assert plan.a_limit == 60.0                     # the larger of the two levels' a_max
+    for _ in range(N_DT):
+        ax.step()
+    assert (ax.v, ax.a) == (10.0, 0.0)
+
+
+def test_triangle_peak_from_rest():
+    plan = plan_transition(5.0, 0.0, 10.0, 60.0, N_DT, T_S)
+    assert plan.kind == "no-hold"
+    assert plan.peak_a == pytest.approx(2 * 5.0 / DT)       # area of a triangle over dt
+    assert plan.t_ramp_up_s == pytest.approx(DT / 2)
+
+
+def _eq7_jerk(dv, a_max, T):
+    t_act = 2 * dv / a_max - T
+    t_r = (T - t_act) / 2
+    return math.inf if t_r <= 0 else a_max / t_r
+
+
+@pytest.mark.parametrize("v0, v1, a_max", [(-10.0, 10.0, 60.0), (5.0, -5.0, 30.0), (10.0, -5.0, 60.0),
+                                           (0.0, 20.0, 60.0)])
+def test_too_much_dv_is_stretched_to_the_shortest_tick_count(v0, v1, a_max):
+    plan = plan_transition(v0, 0.0, v1, a_max, N_DT, T_S)
+    assert plan.kind == "stretched"
+    cap = STRETCH_JERK_FACTOR * a_max / DT
+    dv = abs(v1 - v0)
+    assert _eq7_jerk(dv, a_max, plan.ticks * T_S) <= cap * (1 + 1e-9)
+    assert _eq7_jerk(dv, a_max, (plan.ticks - 1) * T_S) > cap
+    assert plan.jerk == pytest.approx(_eq7_jerk(dv, a_max, plan.ticks * T_S))
+    samples, plans = run({0: (v0, a_max), 40: (v1, a_max)}, 40 + plan.ticks + 5)
+    check_invariants(samples, plans)
+    assert samples[40 + plan.ticks][1] == v1
+    assert samples[40 + plan.ticks - 1][1] != v1
+
+
+def test_target_change_at_an_arbitrary_tick():
+    samples, plans = run({3: (5.0, 30.0), 7: (2.5, 30.0), 8: (4.0, 30.0), 29: (0.0, 30.0)}, 120)
+    check_invariants(samples, plans)
+    assert [k for k, _ in plans] == [3, 7, 8, 29]
+
+
+def test_same_target_does_not_replan():
+    ax = AxisSmoother(0.0, N_DT, T_S)
+    ax.set_target(5.0, 30.0)
+    plan = ax.plan
+    ax.step()
+    ax.set_target(5.0, 30.0)
+    assert ax.plan is plan
+
+
+def test_bad_target_is_refused():
+    ax = AxisSmoother(0.0, N_DT, T_S)
+    for v, a in ((math.nan, 30.0), (5.0, math.inf), (5.0, -1.0)):
+        with pytest.raises(ValueError, match="set_target"):
+            ax.set_target(v, a)
+    assert ax.at_rest and ax.target == 0.0
+
+
+# --------------------------------------------------------------------- random sequences
+LEVELS = [(0.0, 0.0), (5.0, 30.0), (-5.0, 30.0), (10.0, 60.0), (-10.0, 60.0)]
+target = st.one_of(
+    st.sampled_from(LEVELS),
+    # Watchdog-style scaled targets at any tick.
+    st.tuples(st.sampled_from(LEVELS[1:]), st.floats(0.0, 1.0)).map(lambda t: (t[0][0] * t[1], t[0][1])),
+)
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(st.tuples(st.integers(1, 40), target), min_size=1, max_size=12),
+       st.sampled_from([(N_DT, T_S), (250, 0.001), (3, 0.05)]))
+def test_random_command_sequences_keep_all_invariants(changes, timing):
+    accel_ticks, period = timing
+    scale = round(T_S / period) if period < T_S else 1
+    events, k = {}, 0
+    for gap, tgt in changes:
+        k += gap * scale
+        events[k] = tgt
+    events[k + 1] = (0.0, 60.0)
+    samples, plans = run(events, k + 3 * accel_ticks + 10, accel_ticks, period)
+    check_invariants(samples, plans, period)
+    assert all(abs(a) <= 60.0 * (1 + EPS) for _, _, a in samples)
+    assert samples[-1][1:] == (0.0, 0.0)
+
+
+# --------------------------------------------------------------------- drift and integration
+def _bits(x: float) -> bytes:
+    return struct.pack("<d", x)
+
+
+def test_no_drift_over_ten_minutes_of_rest():
+    cfg = load_config()
+    sm = Smoother(cfg.timing, (200.0, 150.0, -100.0), q4_channel=True)
+    start = [_bits(c) for c in sm.state()]
+    for _ in range(60_000):          # 10 minutes at 100 Hz
+        out = sm.step()
+    assert [_bits(c) for c in out] == start
+    assert sm.at_rest
+
+
+def test_no_drift_at_rest_after_motion():
+    ax = AxisSmoother(123.456, N_DT, T_S)
+    ax.set_target(10.0, 60.0)
+    for _ in range(37):
+        ax.step()
+    ax.set_target(-5.0, 30.0)
+    for _ in range(13):
+        ax.step()
+    ax.set_target(0.0, 30.0)
+    while not ax.at_rest:
+        ax.step()
+    p = _bits(ax.p)
+    for _ in range(60_000):
+        assert ax.step()[1] == 0.0
+    assert _bits(ax.p) == p
+
+
+def test_cumulative_trapezoid_agrees_with_exact_position():
+    """The seed integrates v with cumtrapz at t_s; the exact pieces differ by at most
+    sum(jerk * t_s^3 / 12) over the ramp ticks (the trapezoid rule's error on a cubic)."""
+    events = {10: (5.0, 30.0), 70: (0.0, 30.0), 100: (-10.0, 60.0), 110: (10.0, 60.0), 190: (0.0, 60.0)}
+    samples, plans = run(events, 300)
+    trapz = 0.0
+    bound = 0.0
+    worst = 0.0
+    jmax = max(p.jerk for _, p in plans)
+    for k in range(1, len(samples)):
+        trapz += 0.5 * (samples[k - 1][1] + samples[k][1]) * T_S
+        bound += jmax * T_S ** 3 / 12
+        worst = max(worst, abs(trapz - samples[k][0]))
+    assert worst <= bound
+    assert worst < 1e-3                 # mm: the stated tolerance
+
+
+# --------------------------------------------------------------------- stopping helpers
+@pytest.mark.parametrize("v, a, a_lim", [(10.0, 0.0, 60.0), (5.0, 30.0, 30.0), (4.0, -20.0, 60.0),
+                                         (-7.0, 10.0, 60.0), (1.0, -55.0, 60.0)])
+def test_stopping_distance_matches_the_executed_stop(v, a, a_lim):
+    # Build the state (v, a) by running a smoother, then stop it and measure.
+    ax = AxisSmoother(0.0, N_DT, T_S)
+    ax.v, ax.a, ax.target, ax.target_a_max = v, a, v, a_lim     # a state mid-transition
+    predicted = ax.stopping_distance()
+    assert predicted == pytest.approx(stopping_distance(v, a, a_lim, N_DT, T_S))
+    p0 = ax.p
+    ax.set_target(0.0, 0.0)
+    reach = 0.0
+    while not ax.at_rest:
+        reach = max(reach, abs(ax.step()[0] - p0))
+    assert reach <= predicted + 1e-12
+    assert reach == pytest.approx(predicted, abs=a_lim * T_S ** 2)   # sampled vs continuous maximum
+
+
+def test_max_speed_to_stop_within_is_the_inverse():
+    for d in (0.1, 0.5, 1.0):
+        v = max_speed_to_stop_within(d, 60.0, N_DT, T_S)
+        assert stopping_distance(v, 0.0, 60.0, N_DT, T_S) == pytest.approx(d)
+    v = max_speed_to_stop_within(100.0, 60.0, N_DT, T_S)      # capped below the stretch boundary
+    assert v < 60.0 * DT
+    assert plan_transition(v, 0.0, 0.0, 60.0, N_DT, T_S).ticks == N_DT
+    assert max_speed_to_stop_within(0.0, 60.0, N_DT, T_S) == 0.0
+
+
+# --------------------------------------------------------------------- the 3+1 axis smoother
+def test_smoother_axes_and_q4_channel():
+    cfg = load_config()
+    sm = Smoother(cfg.timing, (1.0, 2.0, 3.0, 0.5), q4_channel=True)
+    sm.set_targets([(5.0, 30.0), (0.0, 0.0), (-10.0, 60.0), (0.2, 1.2)])
+    for _ in range(cfg.timing.ticks_per_accel):
+        out = sm.step()
+    assert (out.vx_mm_s, out.vy_mm_s, out.vz_mm_s, out.dq4_rad_s) == (5.0, 0.0, -10.0, 0.2)
+    assert out.y_mm == 2.0
+    assert out.x_mm == pytest.approx(1.0 + 5.0 * cfg.timing.accel_time_s / 2)
+    no_q4 = Smoother(cfg.timing, (1.0, 2.0, 3.0), q4_channel=False)
+    no_q4.set_targets([(5.0, 30.0), (0.0, 0.0), (0.0, 0.0), (0.2, 1.2)])
+    out = no_q4.step()
+    assert (out.q4_rad, out.dq4_rad_s, out.ddq4_rad_s2) == (0.0, 0.0, 0.0)
+    assert out.ax_mm_s2 > 0.0
