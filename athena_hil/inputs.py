@@ -115,7 +115,9 @@ class ScenarioInput(_Opened, InputSource):
     ``change_time_s`` is ``start_time_s`` plus ``time_s`` of the newest event,
     applied at or before the tick, whose deflection differs from the one held
     before it; an event that repeats the held deflection is not a change.  Events
-    between two input samples count when the later sample is taken.
+    between two input samples count when the later sample is taken.  An event
+    applies from its rounded tick (``event_tick``), so an event off the tick grid
+    can have ``change_time_s`` up to half a period after that tick's time.
     """
 
     def __init__(self, scenario: Scenario, period_s: float):
