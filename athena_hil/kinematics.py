@@ -45,13 +45,13 @@ CONDITIONS: dict[str, str] = {
     "E2_low": "E2: rho2 - l4 <= 0",
     "h": "h: |h| >= l3",
     "E3": "E3: D >= 2 l2",
-    "E3_low": "E3: D <= 0",
 }
 MARGIN_NAMES: tuple[str, ...] = tuple(CONDITIONS)
 
 # A margin that cannot be evaluated because an earlier condition fails (h when
-# E2 fails, D when h fails, everything when l_ins = 0) is -inf: outside by an
-# unknown amount, so thresholds and min() treat it as the worst case.
+# E2 fails, E3 when h fails, everything but l_ins_max when l_ins = 0) is -inf:
+# outside by an unknown amount, so thresholds and min() treat it as the worst
+# case.  It is not listed as failing: the earlier condition is the reason.
 UNDEFINED_MARGIN = -math.inf
 
 # FK accepts a Newton solution only if the joint residual (q3 scaled by
@@ -86,10 +86,9 @@ class UnreachableError(ValueError):
         self.margins = margins
         self.index = index
         where = f" (array index {index})" if index is not None else ""
-        shown = ", ".join(f"{n} = {_fmt_margin(margins[n])} mm" for n in failing) if failing else detail
-        super().__init__(
-            f"tip {_fmt_tip(self.tip_mm)} mm{where} is unreachable: {self.condition}"
-            f" ({shown}; a margin must be > 0)")
+        shown = (" (" + ", ".join(f"{n} = {_fmt_margin(margins[n])} mm" for n in failing)
+                 + "; a margin must be > 0)") if failing else ""
+        super().__init__(f"tip {_fmt_tip(self.tip_mm)} mm{where} is unreachable: {self.condition}{shown}")
 
 
 class FKError(ValueError):
@@ -222,7 +221,7 @@ def _stage_q(xp, p: _Params, rho1, abs_h, a, b, D):
 
 def _margin_values(p: _Params, l, c, abs_h, D):
     """The margins in MARGIN_NAMES order (mm, > 0 inside)."""
-    return (l, p.L - l, p.l1 - c, c, p.l3 - abs_h, p.two_l2 - D, D)
+    return (l, p.L - l, p.l1 - c, c, p.l3 - abs_h, p.two_l2 - D)
 
 
 def _jet(p: _Params, s: _Pose, vx, vy, vz, ax, ay, az):
@@ -402,7 +401,7 @@ class Kinematics:
         """
         x, y, z = _one_tip(tip_mm)
         m = dict(zip(MARGIN_NAMES, self._margins(x, y, z)))
-        failing = tuple(n for n in MARGIN_NAMES if not m[n] > 0)
+        failing = _failing(m)
         if failing:
             return Reachability(False, failing, m)
         s = self._pose(x, y, z)
@@ -450,26 +449,31 @@ class Kinematics:
         if not abs(h) < p.l3:
             raise FKError(q, f"|q1 - q2| / 2 = {abs(h):.6g} mm is not < l3 = {p.l3:g} mm")
         weight = np.array([1.0, 1.0, p.row3_mm])
+
+        def residual(tip):   # weighted q(tip) - q, or None outside the workspace
+            s = self._pose(*tip)
+            return None if s is None else (np.array([s.q1, s.q2, s.q3]) - q) * weight
+
         x = np.array(guess, dtype=float)
-        if self._pose(*x) is None:
+        r = residual(x)
+        if r is None:
             raise FKError(q, f"the start tip {_fmt_tip(x)} mm is unreachable: "
                              f"{self._unreachable(tuple(x)).condition}")
-        r = (self.ik(x) - q) * weight
         tol = self.config.fk_tolerance_mm
         for it in range(1, self.config.fk_max_iterations + 1):
             # q(x - dx) = q(x) - J dx = q  =>  J dx = r, J = -A
             try:
                 dx = np.linalg.solve(-self.jacobian(x), r / weight)
-            except np.linalg.LinAlgError:
-                raise FKError(q, f"A is singular at {_fmt_tip(x)} mm", it, float(np.linalg.norm(r))) from None
+            except (np.linalg.LinAlgError, UnreachableError) as exc:
+                raise FKError(q, f"A is singular at {_fmt_tip(x)} mm ({exc})", it,
+                              float(np.linalg.norm(r))) from None
             step = 1.0
             for _ in range(_FK_MAX_HALVINGS):
                 x_new = x - step * dx
-                if self._pose(*x_new) is not None:
-                    r_new = (self.ik(x_new) - q) * weight
-                    small = step * np.linalg.norm(dx) <= tol
-                    if small or np.linalg.norm(r_new) < np.linalg.norm(r):
-                        break
+                r_new = residual(x_new)
+                if r_new is not None and (step * np.linalg.norm(dx) <= tol
+                                          or np.linalg.norm(r_new) < np.linalg.norm(r)):
+                    break
                 step *= 0.5
             else:
                 raise FKError(q, f"no Newton step from {_fmt_tip(x)} mm stays in the workspace and "
@@ -493,7 +497,7 @@ class Kinematics:
         if not (0.0 < c < p.l1 and hh < p.l3_sq):
             return None
         abs_h, l3p, sr, cr, a, b, D = _stage_abd(math, p, c, hh, rho3)
-        if not (abs_h < p.l3 and 0.0 < D < p.two_l2):
+        if not (abs_h < p.l3 and 0.0 < D < p.two_l2):   # D = 0 is possible only if l1 = l3
             return None
         h, E, q1, q2, q3 = _stage_q(math, p, rho1, abs_h, a, b, D)
         return _Pose(x, y, z, l, k, u, w, rho1, rho2, rho3, c, h, l3p, sr, cr, a, b, D, E, q1, q2, q3)
@@ -502,12 +506,12 @@ class Kinematics:
         p = self._p
         l = _l_ins(math, x, y, z)
         if not l > 0:
-            return (l, p.L - l) + (UNDEFINED_MARGIN,) * 5
+            return (l, p.L - l) + (UNDEFINED_MARGIN,) * 4
         _, _, _, _, _, rho3, c, hh = _stage_rho(math, p, x, y, z, l)
         if hh < 0:
-            return (l, p.L - l, p.l1 - c, c) + (UNDEFINED_MARGIN,) * 3
+            return (l, p.L - l, p.l1 - c, c) + (UNDEFINED_MARGIN,) * 2
         if hh > p.l3_sq:
-            return (l, p.L - l, p.l1 - c, c, p.l3 - math.sqrt(hh)) + (UNDEFINED_MARGIN,) * 2
+            return (l, p.L - l, p.l1 - c, c, p.l3 - math.sqrt(hh), UNDEFINED_MARGIN)
         abs_h, _, _, _, _, _, D = _stage_abd(math, p, c, hh, rho3)
         return _margin_values(p, l, c, abs_h, D)
 
@@ -521,7 +525,8 @@ class Kinematics:
             abs_h, l3p, sr, cr, a, b, D = _stage_abd(_NP, p, c, hh, rho3)
             h, E, q1, q2, q3 = _stage_q(_NP, p, rho1, abs_h, a, b, D)
             ok = np.logical_and.reduce([m > 0 for m in _margin_values(p, l, c, abs_h, D)])
-        ok &= np.isfinite(q1) & np.isfinite(q2) & np.isfinite(q3)
+        # D = 0 (a, b both zero: possible only if l1 = l3) leaves q3 undefined.
+        ok &= (D > 0) & np.isfinite(q1) & np.isfinite(q2) & np.isfinite(q3)
         if not np.all(ok):
             self._raise_first(np.stack([x, y, z], axis=-1), ok)
         return _Pose(x, y, z, l, k, u, w, rho1, rho2, rho3, c, h, l3p, sr, cr, a, b, D, E, q1, q2, q3)
@@ -545,17 +550,23 @@ class Kinematics:
         raise self._unreachable(tuple(tip), idx)
 
     def _unreachable(self, tip, index=None) -> UnreachableError:
-        diag = self.diagnose(tip)
-        if diag.failing:
-            return UnreachableError(tip, diag.failing, diag.margins_mm, index)
-        return UnreachableError(tip, (), diag.margins_mm, index,
-                                detail="the tip is within float precision of a boundary")
+        # Margins only (no A here: diagnose -> jacobian -> _unreachable must not recurse).
+        m = self.margins(tip)
+        failing = _failing(m)
+        if failing:
+            return UnreachableError(tip, failing, m, index)
+        return UnreachableError(tip, (), m, index, detail="the tip is within float precision of a boundary")
 
     def _non_finite(self, tip, v, a) -> ValueError:
         for name, vec in (("tip_mm", tip), ("v_mm_s", v), ("a_mm_s2", a)):
             if not all(math.isfinite(c) for c in vec):
                 return NonFiniteInputError(f"joint_state: {name} = {list(vec)} is not finite")
         return self._unreachable(tip)
+
+
+def _failing(margins: dict[str, float]) -> tuple[str, ...]:
+    """Names of the conditions that fail (margin <= 0); undefined margins follow from an earlier one."""
+    return tuple(n for n in MARGIN_NAMES if not margins[n] > 0 and margins[n] != UNDEFINED_MARGIN)
 
 
 # --------------------------------------------------------------------------- input checks
