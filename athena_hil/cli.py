@@ -60,6 +60,25 @@ def _print_tree(node, indent: int = 0) -> None:
             print(f"{pad}{key}: {value}")
 
 
+def _add_run(sub: argparse._SubParsersAction) -> None:
+    from .run import add_run_arguments
+
+    p = sub.add_parser("run", help="run the bridge: --sim for simulated drives on a virtual CAN bus",
+                       description="Run the control loop. With --sim: the in-process drive "
+                                   "simulator and, by default, the paper-table1 scenario.")
+    add_run_arguments(p)
+    p.set_defaults(func=_cmd_run)
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from .run import RunError, run_main
+
+    try:
+        return run_main(args)
+    except RunError as exc:
+        raise UserError(str(exc)) from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="athena-hil",
@@ -70,7 +89,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-_SUBCOMMANDS = [_add_check_config]
+_SUBCOMMANDS = [_add_check_config, _add_run]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -81,6 +100,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, UserError) as exc:
         print(f"athena-hil {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE_ERROR
+    except KeyboardInterrupt:
+        print(f"athena-hil {args.command}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":
