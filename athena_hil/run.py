@@ -23,12 +23,10 @@ from . import config as config_mod
 from .config import ConfigError, RobotConfig
 from .inputs import InputError, InputSource, make_input
 from .kinematics import FKError, Kinematics
-from .loop import STREAMS, ControlLoop, LoopFault
 from .realtime import apply_realtime, restore_gc
 from .recorder import Recorder, RecorderError, prepare_run_dir
 from .scenario import ScenarioError, load_scenario
 from .timebase import FixedRateScheduler, MonotonicClock, SteppedClock
-from .watchdog import Watchdog
 
 LOOP_FAULT_KINDS = ("overrun",)
 DEFAULT_RUNS_DIR = Path("runs")
@@ -74,6 +72,8 @@ def _duration_ticks(duration_s: float | None, cfg: RobotConfig) -> int | None:
 def _parse_faults(specs: list[str], cfg: RobotConfig, sim: bool):
     """Split --fault strings into simulator faults and faults of the loop itself."""
     from drivers.base import parse_fault
+
+    from .loop import LoopFault
 
     drive_faults, loop_faults = [], []
     t_s = cfg.timing.setpoint_period_s
@@ -144,7 +144,7 @@ class _StatusLine:
         self.every = max(1, round(0.1 / cfg.timing.setpoint_period_s))
         self.t_s = cfg.timing.setpoint_period_s
 
-    def __call__(self, k: int, loop: ControlLoop) -> None:
+    def __call__(self, k: int, loop) -> None:
         if k % self.every:
             return
         x, y, z = loop.result.final_tip_mm
@@ -192,6 +192,8 @@ def _start_drives(args, cfg: RobotConfig, kin: Kinematics, scenario_tip, drive_f
 
 def bumpless_start(cfg: RobotConfig, kin: Kinematics, q_meas) -> tuple[float, float, float]:
     """The tip of the measured joint positions (FK); refuses poses outside reach or limits."""
+    from .watchdog import Watchdog
+
     q123 = [float(c) for c in q_meas[:3]]
     if not all(math.isfinite(c) for c in q_meas):
         raise RunError(f"the drives report non-finite positions {list(q_meas)}; refusing to enable")
@@ -209,6 +211,9 @@ def bumpless_start(cfg: RobotConfig, kin: Kinematics, q_meas) -> tuple[float, fl
 
 def run_main(args: argparse.Namespace) -> int:
     """Run the main job; returns the exit code."""
+    # The loop pulls in every stage; imported here so other subcommands start fast.
+    from .loop import STREAMS, ControlLoop
+
     cfg = config_mod.load_config(args.config)
     if args.rate_hz is not None:
         cfg = cfg.with_rate(args.rate_hz)
