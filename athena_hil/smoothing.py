@@ -129,13 +129,17 @@ def plan_transition(v0: float, a0: float, v_target: float, a_lim: float,
     stays continuous).  Pure: used by the smoother, the stopping helpers and
     the config checks.
     """
+    return TransitionPlan(v0, a0, v_target, *_solve(v0, a0, v_target, a_lim, accel_ticks, period_s))
+
+
+def _solve(v0: float, a0: float, v_target: float, a_lim: float, accel_ticks: int, period_s: float):
+    """The plan as a plain tuple (the smoother's hot path skips the dataclass)."""
     a_lim = max(a_lim, abs(a0))
     if not a_lim > 0.0:
         raise ValueError(f"transition {v0} -> {v_target}: acceleration limit {a_lim}, expected > 0")
     dv = v_target - v0
     if dv == 0.0 and a0 == 0.0:
-        return TransitionPlan(v0, a0, v_target, a_lim, 0, 0.0, "none", 0.0, 0.0, 0.0, 0.0, 0.0,
-                              (), 0.0)
+        return a_lim, 0, 0.0, "none", 0.0, 0.0, 0.0, 0.0, 0.0, (), 0.0
     dt = accel_ticks * period_s
     ticks = accel_ticks
     T = dt
@@ -174,8 +178,7 @@ def plan_transition(v0: float, a0: float, v_target: float, a_lim: float,
         v += dur * (a + 0.5 * j * dur)
         a = a_end
         t += dur
-    return TransitionPlan(v0, a0, v_target, a_lim, ticks, T, kind, peak, jerk,
-                          t_up, t_const, t_down, tuple(pieces), dp)
+    return a_lim, ticks, T, kind, peak, jerk, t_up, t_const, t_down, tuple(pieces), dp
 
 
 class AxisSmoother:
@@ -186,8 +189,9 @@ class AxisSmoother:
     tick k is held (constant v, exact p = p_k + v * n * t_s) until the next change.
     """
 
-    __slots__ = ("p", "v", "a", "target", "target_a_max", "plan", "_accel_ticks", "_period_s",
-                 "_n", "_p0", "_piece", "_pieces", "_ticks", "_last_piece")
+    __slots__ = ("p", "v", "a", "target", "target_a_max", "_accel_ticks", "_period_s",
+                 "_n", "_p0", "_ticks", "_pieces", "_piece", "_t_switch", "_cur", "_dp_end",
+                 "_raw", "_plan_start", "_plan_obj")
 
     def __init__(self, position: float, accel_ticks: int, period_s: float):
         if not math.isfinite(position):
@@ -199,15 +203,22 @@ class AxisSmoother:
         self.a = 0.0
         self.target = 0.0
         self.target_a_max = 0.0
-        self.plan: TransitionPlan | None = None
         self._accel_ticks = accel_ticks
         self._period_s = period_s
         self._n = 0            # ticks since the start of the current plan or cruise
         self._p0 = self.p      # position at that start
-        self._piece = 0
-        self._pieces = ()
-        self._ticks = 0
-        self._last_piece = 0
+        self._ticks = 0        # length of the running plan in ticks; 0 = no plan
+        self._raw = None
+        self._plan_obj = None
+
+    @property
+    def plan(self) -> TransitionPlan | None:
+        """The running transition (None when cruising or at rest)."""
+        if not self._ticks:
+            return None
+        if self._plan_obj is None:
+            self._plan_obj = TransitionPlan(*self._plan_start, *self._raw)
+        return self._plan_obj
 
     def set_target(self, v_target: float, a_max: float) -> None:
         """Command a new velocity; plans only if it differs from the current target.
@@ -222,60 +233,72 @@ class AxisSmoother:
         if not (math.isfinite(v_target) and math.isfinite(a_max) and a_max >= 0.0):
             raise ValueError(f"set_target: found v_target={v_target!r}, a_max={a_max!r}, "
                              "expected finite numbers with a_max >= 0")
-        a_lim = max(self.target_a_max, a_max)
-        plan = plan_transition(self.v, self.a, v_target, a_lim, self._accel_ticks, self._period_s)
+        v, a = self.v, self.a
+        raw = _solve(v, a, v_target, max(self.target_a_max, a_max), self._accel_ticks, self._period_s)
         self.target = v_target
         self.target_a_max = a_max if v_target != 0.0 else 0.0
         self._p0 = self.p
         self._n = 0
-        if plan.ticks == 0:       # already there with a = 0
-            self.plan = None
+        self._plan_obj = None
+        ticks = raw[1]
+        self._ticks = ticks
+        if not ticks:             # already there with a = 0
             self.v = v_target
             return
-        self.plan = plan
-        self._pieces = plan.pieces
+        self._raw = raw
+        self._plan_start = (v, a, v_target)
+        pieces = raw[9]
+        self._pieces = pieces
         self._piece = 0
-        self._last_piece = len(plan.pieces) - 1
-        self._ticks = plan.ticks
+        self._cur = pieces[0][:1] + pieces[0][2:]      # (t_start, dp, v, a, jerk)
+        self._t_switch = pieces[0][1] if len(pieces) > 1 else math.inf
+        self._dp_end = raw[10]
 
     def step(self) -> tuple[float, float, float]:
         """Advance one tick; return (p, v, a) at the new tick."""
-        plan = self.plan
-        if plan is None:
-            v = self.v
-            if v == 0.0:
-                return self.p, 0.0, 0.0          # rest: position untouched, bit for bit
+        if self._ticks:
             n = self._n + 1
-            self._n = n
-            self.p = p = self._p0 + v * (n * self._period_s)
-            return p, v, 0.0
-        n = self._n + 1
-        if n >= self._ticks:
+            if n < self._ticks:
+                self._n = n
+                t = n * self._period_s
+                if t >= self._t_switch:
+                    self._next_piece(t)
+                t0, dp, v, a, j = self._cur
+                tau = t - t0
+                self.a = a_new = a + j * tau
+                self.v = v_new = v + tau * (a + 0.5 * j * tau)
+                self.p = p = self._p0 + dp + tau * (v + tau * (0.5 * a + tau * j * (1.0 / 6.0)))
+                return p, v_new, a_new
             # End of the transition: the target exactly, a = 0, exact end position.
-            self.p = p = self._p0 + plan.dp_end
-            self.v = v = plan.v_target
+            self.p = p = self._p0 + self._dp_end
+            self.v = v = self.target
             self.a = 0.0
-            self.plan = None
+            self._ticks = 0
+            self._plan_obj = None
             self._p0 = p
             self._n = 0
             return p, v, 0.0
+        v = self.v
+        if v == 0.0:
+            return self.p, 0.0, 0.0              # rest: position untouched, bit for bit
+        n = self._n + 1
         self._n = n
-        t = n * self._period_s
+        self.p = p = self._p0 + v * (n * self._period_s)
+        return p, v, 0.0
+
+    def _next_piece(self, t: float) -> None:
         pieces = self._pieces
         i = self._piece
-        while i < self._last_piece and t >= pieces[i][1]:
+        last = len(pieces) - 1
+        while i < last and t >= pieces[i][1]:
             i += 1
         self._piece = i
-        t0, _, dp, v, a, j = pieces[i]
-        tau = t - t0
-        self.a = a_new = a + j * tau
-        self.v = v_new = v + tau * (a + 0.5 * j * tau)
-        self.p = p = self._p0 + dp + tau * (v + tau * (0.5 * a + tau * j * (1.0 / 6.0)))
-        return p, v_new, a_new
+        self._cur = pieces[i][:1] + pieces[i][2:]
+        self._t_switch = pieces[i][1] if i < last else math.inf
 
     @property
     def at_rest(self) -> bool:
-        return self.v == 0.0 and self.a == 0.0 and self.plan is None
+        return self.v == 0.0 and self.a == 0.0 and not self._ticks
 
     def stopping_distance(self, a_max: float = 0.0) -> float:
         """Largest |displacement| if the target became 0 now (same rules as set_target)."""
@@ -324,7 +347,12 @@ class SmootherOutput(NamedTuple):
 
 
 class Smoother:
-    """Three Cartesian axes (mm) and an optional q4 channel (rad), stepped together."""
+    """Three Cartesian axes (mm) and an optional q4 channel (rad), stepped together.
+
+    Change targets through :meth:`set_targets` / :meth:`set_axis_target` (they
+    wake the smoother up; while every channel is at rest :meth:`step` returns
+    the same output object without touching any state).
+    """
 
     def __init__(self, timing, initial_position: Sequence[float], q4_channel: bool):
         """``timing``: config.Timing.  ``initial_position``: x, y, z in mm [, q4 in rad (default 0)]."""
@@ -339,6 +367,7 @@ class Smoother:
         self.q4 = AxisSmoother(pos[3], n, t_s)
         self._all = self.axes + ((self.q4,) if q4_channel else ())
         self._out = self.state()
+        self._idle = True
 
     def set_targets(self, commands) -> None:
         """Set the targets from a MappedCommand, or a sequence of objects with ``v``
@@ -350,18 +379,32 @@ class Smoother:
                 smoother.set_target(cmd[0], cmd[1])
             else:
                 smoother.set_target(cmd.v, cmd.a_max)
+        self._idle = False
+
+    def set_axis_target(self, index: int, v_target: float, a_max: float) -> None:
+        """Set one channel's target: 0, 1, 2 = x, y, z; 3 = q4 (with the q4 channel only)."""
+        self._all[index].set_target(v_target, a_max)
+        self._idle = False
 
     def step(self) -> SmootherOutput:
         """Advance all channels one tick; return the state at the new tick."""
+        if self._idle:
+            return self._out
         x, y, z = self.axes
         px, vx, ax = x.step()
         py, vy, ay = y.step()
         pz, vz, az = z.step()
         if self.q4_channel:
-            p4, v4, a4 = self.q4.step()
+            q4 = self.q4
+            p4, v4, a4 = q4.step()
+            moving = q4._ticks or v4 != 0.0
         else:
             p4, v4, a4 = self.q4.p, 0.0, 0.0
-        self._out = out = SmootherOutput(px, py, pz, vx, vy, vz, ax, ay, az, p4, v4, a4)
+            moving = False
+        # tuple.__new__ skips the NamedTuple's keyword handling: half the cost per tick.
+        self._out = out = _new_tuple(SmootherOutput, (px, py, pz, vx, vy, vz, ax, ay, az, p4, v4, a4))
+        self._idle = not (moving or x._ticks or y._ticks or z._ticks
+                          or vx != 0.0 or vy != 0.0 or vz != 0.0)
         return out
 
     def state(self) -> SmootherOutput:
@@ -373,3 +416,6 @@ class Smoother:
     @property
     def at_rest(self) -> bool:
         return all(s.at_rest for s in self._all)
+
+
+_new_tuple = tuple.__new__
