@@ -1,0 +1,93 @@
+"""CAN bus load of the cyclic traffic, from the configuration alone.
+
+Pure arithmetic with no CAN import, so config validation can use it.  The load
+is the worst case: every frame counted with the maximum number of stuff bits.
+
+Worst-case length of a CAN 2.0A (11-bit identifier) data frame with ``n`` data
+bytes (Davis, Burns, Bril, Lukkien 2007, "Controller Area Network schedulability
+analysis refuted, revisited and revised", Eq. 1 with g = 34)::
+
+    bits(n) = 8n + 47 + floor((34 + 8n - 1) / 4)
+
+34 bits (SOF, identifier, RTR, IDE, r0, DLC, CRC) plus the 8n data bits are
+subject to stuffing, at worst one stuff bit per 4 bits after the first; 13 bits
+(CRC delimiter, ACK slot and delimiter, EOF, interframe space) are not.
+bits(0) = 55 (SYNC), bits(1) = 65 (heartbeat), bits(4) = 95, bits(6) = 115,
+bits(8) = 135.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+WARN_FRACTION = 0.5      # config validation warns above this load
+REFUSE_FRACTION = 0.8    # and refuses above this one
+
+# Data bytes of the frames this bridge puts on the bus (drivers/cia402.py).
+RPDO1_BYTES = 6          # controlword u16 + target position i32
+RPDO2_BYTES = 4          # velocity offset i32
+TPDO1_BYTES = 6          # statusword u16 + position actual i32
+TPDO2_BYTES = 4          # velocity actual i32
+SYNC_BYTES = 0
+HEARTBEAT_BYTES = 1
+
+
+def frame_bits_worst_case(data_bytes: int) -> int:
+    """Worst-case bits on the wire of a standard-identifier data frame, stuff bits included."""
+    if not 0 <= data_bytes <= 8:
+        raise ValueError(f"CAN data length: found {data_bytes} bytes, expected 0..8")
+    stuffed = 34 + 8 * data_bytes
+    return stuffed + 13 + (stuffed - 1) // 4
+
+
+def feedback_divisor(feedback_period_s: float, setpoint_period_s: float) -> int:
+    """n such that the drives send feedback TPDOs every n-th SYNC (TPDO transmission type n).
+
+    n = ceil(feedback_period_s / t_s), at least 1: feedback is never slower than asked.
+    """
+    return max(1, math.ceil(feedback_period_s / setpoint_period_s - 1e-9))
+
+
+@dataclass(frozen=True)
+class BusLoad:
+    """Worst-case bus load, with the bits per second of each traffic class."""
+    bitrate: int
+    bits_per_s: dict[str, float]      # traffic class -> worst-case bits per second
+    feedback_divisor: int             # TPDOs every n-th SYNC
+
+    @property
+    def total_bits_per_s(self) -> float:
+        return sum(self.bits_per_s.values())
+
+    @property
+    def fraction(self) -> float:
+        """Load as a fraction of the bitrate (1.0 = bus saturated)."""
+        return self.total_bits_per_s / self.bitrate
+
+    def describe(self) -> str:
+        parts = ", ".join(f"{name} {bps / self.bitrate:.1%}" for name, bps in self.bits_per_s.items())
+        return f"{self.fraction:.1%} of {self.bitrate} bit/s worst case ({parts})"
+
+
+def bus_load(*, setpoint_period_s: float, feedback_period_s: float, n_drives: int, bitrate: int,
+             velocity_feedforward: bool, velocity_feedback: bool,
+             heartbeat_producer_s: float) -> BusLoad:
+    """Worst-case load of the cyclic traffic: per SYNC one RPDO1 per drive (+ RPDO2 with
+    velocity feed-forward) and the SYNC; per n-th SYNC one TPDO1 per drive (+ TPDO2 with
+    velocity feedback); and each drive's heartbeat.  SDO and EMCY are not cyclic and
+    are left out."""
+    t_s = setpoint_period_s
+    n = feedback_divisor(feedback_period_s, t_s)
+    bits = frame_bits_worst_case
+    per_s = {
+        "RPDO1": n_drives * bits(RPDO1_BYTES) / t_s,
+        "SYNC": bits(SYNC_BYTES) / t_s,
+        "TPDO1": n_drives * bits(TPDO1_BYTES) / (n * t_s),
+        "heartbeat": n_drives * bits(HEARTBEAT_BYTES) / heartbeat_producer_s,
+    }
+    if velocity_feedforward:
+        per_s["RPDO2"] = n_drives * bits(RPDO2_BYTES) / t_s
+    if velocity_feedback:
+        per_s["TPDO2"] = n_drives * bits(TPDO2_BYTES) / (n * t_s)
+    return BusLoad(bitrate, per_s, n)

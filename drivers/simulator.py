@@ -1,0 +1,609 @@
+"""Virtual-CAN drive simulator: the four axis drives as CANopen CiA 402 slaves.
+
+``canopen.LocalNode`` gives each drive its object dictionary (from the EDS), the
+SDO server, NMT and the EMCY producer.  Written here, because LocalNode has none
+of it: SYNC, RPDO and TPDO handling (honouring the PDO mapping the master wrote),
+the CiA 402 power state machine, the CSP motor model, heartbeat production and
+fault injection.
+
+The simulator's clock is the SYNC: the motor advances exactly one interpolation
+period (0x60C2) per SYNC, heartbeats go out every round(0x1017 / period) SYNCs
+and faults start at the SYNC of a tick.  So a run is the same run to run.
+
+Three ways to run it:
+
+- stepped (tests, batch tools): the master calls :meth:`DriveSimulator.service`
+  after each SYNC; :func:`start_simulated_system` wires that up;
+- in-process real time: a receive thread (:meth:`DriveSimulator.start`);
+- its own process on SocketCAN: ``athena-hil sim-drives --interface socketcan
+  --channel vcan0`` (fault ticks then count SYNCs from the first one seen).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import struct
+import threading
+import uuid
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable, Iterator, Sequence
+
+import can
+import canopen
+from canopen.nmt import NmtSlave
+from canopen.sdo import SdoAbortedError
+
+from .base import (INT32_MAX, INT32_MIN, AxisScale, FaultSpec, PowerState, SW_FAULT,
+                   SW_FOLLOWING_ERROR, axis_scales)
+from .cia402 import (COB_HEARTBEAT, COB_SYNC, EDS_PATH, MODE_CSP, CiA402Drives)
+
+EMCY_FOLLOWING_ERROR = 0x8611
+EMCY_POSITION_LIMIT = 0x8612        # CiA 402: reference limit
+EMCY_PDO_LENGTH = 0x8210            # CiA 301: PDO not processed due to length error
+EMCY_PARAMETER = 0x6320             # CiA 301: parameter error
+ABORT_CANNOT_STORE = 0x08000020
+ABORT_VALUE_RANGE = 0x06090030
+ABORT_NOT_MAPPABLE = 0x06040041
+POSITION_LIMIT_MARGIN = 0.02        # drive limits = joint limits widened by 2 % of the range
+SW_INTERNAL_LIMIT = 1 << 11
+SW_FOLLOWS_COMMAND = 1 << 12        # CSP: drive follows the command value
+SW_REMOTE = 1 << 9
+
+_STATUSWORD = {
+    PowerState.SWITCH_ON_DISABLED: 0x0250,
+    PowerState.READY_TO_SWITCH_ON: 0x0231,
+    PowerState.SWITCHED_ON: 0x0233,
+    PowerState.OPERATION_ENABLED: 0x0237 | SW_FOLLOWS_COMMAND,
+    PowerState.QUICK_STOP_ACTIVE: 0x0217,
+    PowerState.FAULT: 0x0218,
+}
+_STRUCT_CHAR = {0x2: "b", 0x3: "h", 0x4: "i", 0x5: "B", 0x6: "H", 0x7: "I"}
+_RPDO_OBJECTS = (0x6040, 0x607A, 0x60B1)                  # what an RPDO may carry here
+_TPDO_OBJECTS = (0x6041, 0x6064, 0x606C, 0x603F, 0x6061)  # what a TPDO may carry here
+_RPDO_COMM = (0x1400, 0x1401)
+_TPDO_COMM = (0x1800, 0x1801)
+
+
+class _SyncClockedNmt(NmtSlave):
+    """NMT slave whose heartbeat the simulator produces on SYNCs (not canopen's timer
+    thread), and which reports state changes."""
+
+    def __init__(self, node_id: int, local_node, on_change: Callable[[int, int], None]):
+        super().__init__(node_id, local_node)
+        self._on_change = on_change
+
+    def start_heartbeat(self, heartbeat_time_ms: int) -> None:
+        self._heartbeat_time_ms = heartbeat_time_ms
+
+    def stop_heartbeat(self) -> None:
+        self._heartbeat_time_ms = 0
+
+    def update_heartbeat(self) -> None:
+        pass
+
+    @property
+    def heartbeat_time_ms(self) -> int:
+        return self._heartbeat_time_ms
+
+    def on_command(self, can_id, data, timestamp):
+        old = self._state
+        super().on_command(can_id, data, timestamp)
+        if self._state != old:
+            self._on_change(old, self._state)
+
+
+class _SimNode(canopen.LocalNode):
+    def __init__(self, node_id: int, od, on_nmt_change: Callable[[int, int], None]):
+        super().__init__(node_id, od)
+        # LocalNode registered its own NmtSlave for 0x1017 writes: swap in the SYNC-clocked one.
+        self._write_callbacks.remove(self.nmt.on_write)
+        self.nmt = _SyncClockedNmt(self.id, self, on_nmt_change)
+        self.add_write_callback(self.nmt.on_write)
+
+
+@dataclass
+class _Pdo:
+    cob_id: int
+    layout: struct.Struct
+    objects: tuple[int, ...]
+    every_n_sync: int = 1
+
+
+class SimulatedAxisDrive:
+    """One simulated CiA 402 CSP drive (positions in counts, like a real drive)."""
+
+    def __init__(self, sim: "DriveSimulator", scale: AxisScale, *, max_velocity: float,
+                 max_acceleration: float, bandwidth_hz: float, initial_q: float,
+                 eds_path: Path = EDS_PATH):
+        self.sim = sim
+        self.scale = scale
+        self.node_id = scale.node_id
+        self.node = _SimNode(scale.node_id, canopen.import_od(str(eds_path), scale.node_id),
+                             self._on_nmt_change)
+        self.node.add_read_callback(self._read_live)
+        self.node.add_write_callback(self._check_write)
+        self.v_max = max_velocity * scale.counts_per_unit            # counts/s
+        self.a_max = max_acceleration * scale.counts_per_unit        # counts/s^2
+        self.omega = 2 * math.pi * bandwidth_hz
+        lo, hi = scale.limits
+        margin = POSITION_LIMIT_MARGIN * (hi - lo)
+        ends = sorted(scale.sign * q * scale.counts_per_unit + scale.offset_counts
+                      for q in (lo - margin, hi + margin))
+        self.limit_counts = (ends[0], ends[1])
+        self.position = float(scale.sign * initial_q * scale.counts_per_unit + scale.offset_counts)
+        self.velocity = 0.0
+        self.state = PowerState.SWITCH_ON_DISABLED
+        self.rx = {0x6040: 0, 0x607A: round(self.position), 0x60B1: 0}  # latest RPDO values
+        self.controlword = 0
+        self.target = self.position
+        self.velocity_offset = 0.0
+        self.following_bit = False
+        self.limit_bit = False
+        self.error_code = 0
+        self.period_s = sim.t_s
+        self.window_counts = float("inf")
+        self.quick_stop_option = 2
+        self.quick_stop_decel = self.a_max
+        self.rpdos: dict[int, _Pdo] = {}
+        self.tpdos: list[_Pdo] = []
+        self.heartbeat_every = 0
+        # Injected faults.
+        self.stalled = self.heartbeat_stopped = self.tpdo_stopped = self.rpdo_dropped = False
+        self.tpdo_delay = 0
+        self._delayed: deque[tuple[int, int, bytes]] = deque()
+        self.refuse_sdo: list[FaultSpec] = []
+
+    # ------------------------------------------------------------------ object dictionary
+    def _read_live(self, index: int, subindex: int, od) -> int | None:
+        live = {0x6041: self.statusword, 0x6064: self.position_counts, 0x606C: self.velocity_counts,
+                0x603F: lambda: self.error_code, 0x6040: lambda: self.controlword,
+                0x607A: lambda: round(self.target), 0x1001: lambda: 0x01 if self.error_code else 0}
+        if index == 0x6061:
+            return self.node.sdo[0x6060].raw
+        getter = live.get(index)
+        return getter() if getter else None
+
+    def _check_write(self, index: int, subindex: int, od, data: bytes) -> None:
+        for spec in self.refuse_sdo:
+            if spec.param is None or int(spec.param) == index:
+                raise SdoAbortedError(ABORT_CANNOT_STORE)
+        value = od.decode_raw(data)
+        if index == 0x6060 and value != MODE_CSP:
+            raise SdoAbortedError(ABORT_VALUE_RANGE)    # this drive only does CSP
+        if index in _RPDO_COMM + _TPDO_COMM and subindex == 2 and not 1 <= value <= 240:
+            raise SdoAbortedError(ABORT_VALUE_RANGE)    # synchronous PDOs only
+        if index in (0x1600, 0x1601, 0x1A00, 0x1A01) and subindex >= 1 and value:
+            allowed = _RPDO_OBJECTS if index < 0x1A00 else _TPDO_OBJECTS
+            if value >> 16 not in allowed or value & 0xFF != len(self.node.object_dictionary[value >> 16]):
+                raise SdoAbortedError(ABORT_NOT_MAPPABLE)
+        if index == 0x60C2 and subindex == 1 and value == 0:
+            raise SdoAbortedError(ABORT_VALUE_RANGE)
+
+    def _od(self, index: int, subindex: int | None = None) -> int:
+        obj = self.node.sdo[index]
+        return (obj if subindex is None else obj[subindex]).raw
+
+    def _pdo(self, comm: int) -> _Pdo | None:
+        cob = self._od(comm, 1)
+        if cob & 0x80000000:
+            return None
+        mapping = comm + 0x200
+        objects, chars = [], "<"
+        for k in range(1, self._od(mapping, 0) + 1):
+            entry = self._od(mapping, k)
+            var = self.node.object_dictionary[entry >> 16]
+            objects.append(entry >> 16)
+            chars += _STRUCT_CHAR[var.data_type]
+        return _Pdo(cob & 0x7FF, struct.Struct(chars), tuple(objects), self._od(comm, 2))
+
+    def _on_nmt_change(self, old: int, new: int) -> None:
+        if new == 0:                       # reset: boot-up, then pre-operational on its own
+            self.node.nmt.send_command(0x80)
+        if new != 5:
+            return
+        # Entering OPERATIONAL: take the configuration the master wrote.
+        value, index = self._od(0x60C2, 1), self._od(0x60C2, 2)
+        self.period_s = value * 10.0 ** index
+        self.window_counts = float(self._od(0x6065))
+        self.quick_stop_option = self._od(0x605A)
+        self.quick_stop_decel = float(self._od(0x6085)) or self.a_max
+        hb_ms = self.node.nmt.heartbeat_time_ms or self._od(0x1017)
+        self.heartbeat_every = max(1, round(hb_ms / 1000 / self.period_s)) if hb_ms else 0
+        self.rpdos = {p.cob_id: p for p in map(self._pdo, _RPDO_COMM) if p}
+        self.tpdos = [p for p in map(self._pdo, _TPDO_COMM) if p]
+        self.sim.routes_changed()
+
+    # ------------------------------------------------------------------ live values
+    def statusword(self) -> int:
+        sw = _STATUSWORD.get(self.state, 0)
+        if self.following_bit:
+            sw |= SW_FOLLOWING_ERROR
+        if self.limit_bit:
+            sw |= SW_INTERNAL_LIMIT
+        return sw
+
+    def position_counts(self) -> int:
+        return max(INT32_MIN, min(INT32_MAX, round(self.position)))
+
+    def velocity_counts(self) -> int:
+        return max(INT32_MIN, min(INT32_MAX, round(self.velocity)))
+
+    # ------------------------------------------------------------------ frames
+    def on_rpdo(self, pdo: _Pdo, data: bytes) -> None:
+        if self.rpdo_dropped:
+            return
+        if len(data) != pdo.layout.size:
+            self.node.emcy.send(EMCY_PDO_LENGTH, 0x11)
+            return
+        self.rx.update(zip(pdo.objects, pdo.layout.unpack(data)))
+
+    def on_sync(self, sync_count: int) -> None:
+        operational = self.node.nmt._state == 5
+        if operational:
+            # Synchronous RPDOs act on SYNC: latch what arrived since the last one.
+            self._step_state(self.rx[0x6040])
+            self.target = float(self.rx[0x607A])
+            self.velocity_offset = float(self.rx[0x60B1])
+            self._step_motor()
+            self._check_limits()
+            for pdo in self.tpdos:
+                if sync_count % pdo.every_n_sync == 0 and not self.tpdo_stopped:
+                    values = {0x6041: self.statusword(), 0x6064: self.position_counts(),
+                              0x606C: self.velocity_counts(), 0x603F: self.error_code,
+                              0x6061: MODE_CSP}
+                    frame = pdo.layout.pack(*(values[o] for o in pdo.objects))
+                    if self.tpdo_delay:
+                        self._delayed.append((sync_count + self.tpdo_delay, pdo.cob_id, frame))
+                    else:
+                        self.sim.send(pdo.cob_id, frame)
+            while self._delayed and self._delayed[0][0] <= sync_count:
+                _, cob, frame = self._delayed.popleft()
+                self.sim.send(cob, frame)
+        if self.heartbeat_every and not self.heartbeat_stopped and sync_count % self.heartbeat_every == 0:
+            self.sim.send(COB_HEARTBEAT + self.node_id, bytes([self.node.nmt._state]))
+
+    # ------------------------------------------------------------------ CiA 402
+    def _step_state(self, cw: int) -> None:
+        rising_reset = cw & 0x80 and not self.controlword & 0x80
+        self.controlword = cw
+        s, S = self.state, PowerState
+        if s is S.FAULT:
+            if rising_reset:
+                self.state = S.SWITCH_ON_DISABLED
+                self.following_bit = self.limit_bit = False
+                self.error_code = 0
+                self.node.emcy.reset()
+            return
+        if not cw & 0x02:                                   # disable voltage
+            if s is not S.SWITCH_ON_DISABLED:
+                self.state = S.SWITCH_ON_DISABLED
+        elif not cw & 0x04:                                 # quick stop
+            if s is S.OPERATION_ENABLED:
+                self.state = S.QUICK_STOP_ACTIVE
+            elif s in (S.READY_TO_SWITCH_ON, S.SWITCHED_ON):
+                self.state = S.SWITCH_ON_DISABLED
+        elif cw & 0x80:
+            pass                                            # fault reset outside FAULT: no command
+        elif not cw & 0x01:                                 # shutdown
+            if s in (S.SWITCH_ON_DISABLED, S.SWITCHED_ON, S.OPERATION_ENABLED):
+                self.state = S.READY_TO_SWITCH_ON
+        elif not cw & 0x08:                                 # switch on / disable operation
+            if s in (S.READY_TO_SWITCH_ON, S.OPERATION_ENABLED):
+                self.state = S.SWITCHED_ON
+        else:                                               # enable operation
+            if s is S.SWITCHED_ON or (s is S.QUICK_STOP_ACTIVE and 5 <= self.quick_stop_option <= 8):
+                self.state = S.OPERATION_ENABLED
+            elif s is S.READY_TO_SWITCH_ON:
+                self.state = S.SWITCHED_ON
+
+    def _step_motor(self) -> None:
+        dt = self.period_s
+        if self.state is PowerState.OPERATION_ENABLED:
+            if self.stalled:
+                self.velocity = 0.0
+                return
+            # First-order lag of the bandwidth, discretised exactly over one period,
+            # plus the velocity feed-forward; then the acceleration and velocity limits.
+            goal = self.target + (self.position - self.target) * math.exp(-self.omega * dt)
+            wanted = (goal - self.position) / dt + self.velocity_offset
+            dv = max(-self.a_max * dt, min(self.a_max * dt, wanted - self.velocity))
+            self.velocity = max(-self.v_max, min(self.v_max, self.velocity + dv))
+        else:
+            # Every other state brakes on the quick-stop deceleration (0x6085).
+            dv = min(abs(self.velocity), self.quick_stop_decel * dt)
+            self.velocity -= math.copysign(dv, self.velocity)
+            if (self.state is PowerState.QUICK_STOP_ACTIVE and self.velocity == 0.0
+                    and self.quick_stop_option in (1, 2)):
+                self.state = PowerState.SWITCH_ON_DISABLED
+        self.position += self.velocity * dt
+
+    def _check_limits(self) -> None:
+        if self.state is not PowerState.OPERATION_ENABLED:
+            return
+        if abs(self.target - self.position) > self.window_counts:
+            self.following_bit = True
+            self.fault(EMCY_FOLLOWING_ERROR)
+        elif not self.limit_counts[0] <= self.position <= self.limit_counts[1]:
+            self.fault_position_limit()
+
+    def fault_position_limit(self) -> None:
+        self.limit_bit = True
+        self.fault(EMCY_POSITION_LIMIT)
+
+    def fault(self, code: int) -> None:
+        """Enter FAULT and send the EMCY (error register bit 0: generic error)."""
+        if self.state is PowerState.FAULT:
+            return
+        self.state = PowerState.FAULT
+        self.error_code = code
+        self.node.emcy.send(code, 0x01)
+
+    def apply_fault(self, spec: FaultSpec) -> None:
+        kind = spec.kind
+        if kind == "emcy":
+            self.fault(int(spec.value))
+        elif kind == "heartbeat_stop":
+            self.heartbeat_stopped = True
+        elif kind == "tpdo_stop":
+            self.tpdo_stopped = True
+        elif kind == "tpdo_delay":
+            self.tpdo_delay = max(1, int(spec.value))
+        elif kind == "rpdo_drop":
+            self.rpdo_dropped = True
+        elif kind == "following_error":
+            self.stalled = True
+        elif kind == "position_limit":
+            self.fault_position_limit()
+
+
+class DriveSimulator:
+    """The four simulated drives on one python-can bus (see the module docstring)."""
+
+    def __init__(self, cfg, bus: can.BusABC, *, faults: Iterable[FaultSpec] = (),
+                 initial_q: Sequence[float] | None = None, eds_path: Path = EDS_PATH,
+                 tick_source: Callable[[], int] | None = None):
+        self.cfg = cfg
+        self.bus = bus
+        self.t_s = cfg.timing.setpoint_period_s
+        self.tick_source = tick_source
+        scales = axis_scales(cfg)
+        if initial_q is None:
+            initial_q = [(lo + hi) / 2 for lo, hi in cfg.limits.joints.position]
+        if len(initial_q) != len(scales):
+            raise ValueError(f"initial_q: expected {len(scales)} positions, got {len(initial_q)}")
+        self.network = canopen.Network(bus)
+        sim = cfg.simulator
+        self.drives = [SimulatedAxisDrive(self, s, max_velocity=sim.max_velocity[i],
+                                          max_acceleration=sim.max_acceleration[i],
+                                          bandwidth_hz=sim.bandwidth_hz, initial_q=initial_q[i],
+                                          eds_path=eds_path)
+                       for i, s in enumerate(scales)]
+        for d in self.drives:
+            self.network[d.node_id] = d.node
+        self._by_node = {d.node_id: d for d in self.drives}
+        self._canopen_ids = {0x000} | {0x600 + d.node_id for d in self.drives}
+        self._rpdo_routes: dict[int, tuple[SimulatedAxisDrive, _Pdo]] = {}
+        self.pending_faults: list[FaultSpec] = []
+        self.applied_faults: list[tuple[int, FaultSpec]] = []    # (tick, spec)
+        self.sync_count = 0
+        self.silent = False
+        self.frames_sent = 0
+        self._lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        for spec in faults:
+            self.inject(spec)
+
+    def inject(self, spec: FaultSpec) -> None:
+        """Schedule a fault (applied at the first SYNC whose tick is >= spec.at_tick;
+        ``sdo_refuse`` applies at once, to configuration writes)."""
+        if spec.node_id is not None and spec.node_id not in self._by_node:
+            raise ValueError(f"fault {spec.kind}: node {spec.node_id} is not a simulated drive "
+                             f"(nodes: {sorted(self._by_node)})")
+        if spec.kind == "sdo_refuse":
+            for d in self.drives:
+                if spec.applies_to(d.node_id):
+                    d.refuse_sdo.append(spec)
+        else:
+            self.pending_faults.append(spec)
+
+    def boot(self) -> None:
+        """Power on: every node sends its boot-up message and enters PRE-OPERATIONAL."""
+        with self._lock:
+            for d in self.drives:
+                d.node.nmt.send_command(0x82)      # reset communication -> boot-up message
+                d.node.nmt.send_command(0x80)      # -> PRE-OPERATIONAL
+
+    def routes_changed(self) -> None:
+        self._rpdo_routes = {cob: (d, p) for d in self.drives for cob, p in d.rpdos.items()}
+
+    def send(self, cob_id: int, data: bytes) -> None:
+        self.network.send_message(cob_id, data)
+        self.frames_sent += 1
+
+    # ------------------------------------------------------------------ processing
+    def handle(self, msg: can.Message, tick: int | None = None) -> None:
+        """Process one received frame; ``tick`` is the loop tick of a SYNC (stepped mode)."""
+        if self.silent or msg.is_error_frame or msg.is_extended_id:
+            return
+        cob = msg.arbitration_id
+        if cob == COB_SYNC:
+            self._on_sync(tick)
+        elif cob in self._canopen_ids:
+            self.network.notify(cob, msg.data, msg.timestamp)
+        else:
+            route = self._rpdo_routes.get(cob)
+            if route is not None:
+                route[0].on_rpdo(route[1], bytes(msg.data))
+
+    def _on_sync(self, tick: int | None) -> None:
+        if tick is None:
+            tick = self.tick_source() if self.tick_source is not None else self.sync_count
+        self.sync_count += 1
+        if self.pending_faults:
+            due = [f for f in self.pending_faults if tick >= f.at_tick]
+            for spec in due:
+                self.pending_faults.remove(spec)
+                self.applied_faults.append((tick, spec))
+                if spec.kind == "bus_silence":
+                    self.silent = True
+                else:
+                    for d in self.drives:
+                        if spec.applies_to(d.node_id):
+                            d.apply_fault(spec)
+            if self.silent:
+                return
+        for d in self.drives:
+            d.on_sync(self.sync_count)
+
+    def service(self, tick: int) -> None:
+        """Stepped mode: process every frame received so far, SYNCs stamped with ``tick``."""
+        with self._lock:
+            recv = self.bus.recv
+            while (msg := recv(0)) is not None:
+                self.handle(msg, tick)
+
+    def _serve(self, stop: threading.Event) -> None:
+        while not stop.is_set():
+            msg = self.bus.recv(0.005)
+            if msg is not None:
+                with self._lock:
+                    self.handle(msg)
+
+    @contextlib.contextmanager
+    def serve_in_background(self) -> Iterator[None]:
+        """Process frames in a thread while the context is open (the master's SDO phase)."""
+        stop = threading.Event()
+        thread = threading.Thread(target=self._serve, args=(stop,), name="drive-simulator-sdo",
+                                  daemon=True)
+        thread.start()
+        try:
+            yield
+        finally:
+            stop.set()
+            thread.join()
+
+    def start(self) -> None:
+        """Real-time mode: process frames in a receive thread until :meth:`stop`."""
+        if self._thread is not None:
+            return
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._serve, args=(self._stop,),
+                                        name="drive-simulator", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        if self._thread is not None:
+            self._stop.set()
+            self._thread.join()
+            self._thread = None
+
+    def serve_forever(self, stop: threading.Event) -> None:
+        """Process frames on this thread until ``stop`` is set (``athena-hil sim-drives``)."""
+        self._serve(stop)
+
+
+class CanLogger:
+    """Every frame on a virtual channel to a python-can log file (writer chosen by suffix:
+    .log candump, .asc, .blf), from its own bus and thread."""
+
+    def __init__(self, channel: str, path: Path):
+        self.path = Path(path)
+        self.bus = can.Bus(interface="virtual", channel=channel)
+        self.writer = can.Logger(str(self.path))
+        self.frames = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="can-logger", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            msg = self.bus.recv(0.02)
+            if msg is not None:
+                self.writer.on_message_received(msg)
+                self.frames += 1
+
+    def close(self) -> None:
+        """Write what is still queued, then close the file."""
+        self._stop.set()
+        self._thread.join()
+        while (msg := self.bus.recv(0)) is not None:
+            self.writer.on_message_received(msg)
+            self.frames += 1
+        self.writer.stop()
+        self.bus.shutdown()
+
+
+@dataclass
+class SimulatorHandle:
+    """What :func:`start_simulated_system` started; :meth:`close` tears it all down."""
+    simulator: DriveSimulator
+    drives: CiA402Drives
+    channel: str
+    log: CanLogger | None
+    stepped: bool
+    _buses: list = field(default_factory=list)
+    _closed: bool = False
+
+    @property
+    def log_path(self) -> Path | None:
+        return self.log.path if self.log else None
+
+    def open_bus(self) -> can.BusABC:
+        """Another virtual bus on the same channel (e.g. to inject foreign frames)."""
+        bus = can.Bus(interface="virtual", channel=self.channel)
+        self._buses.append(bus)
+        return bus
+
+    def inject(self, spec: FaultSpec) -> None:
+        self.simulator.inject(spec)
+
+    def close(self) -> None:
+        """Close the master (drives disabled), stop the simulator, flush the log."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self.drives.close()
+        finally:
+            self.simulator.stop()
+            for bus in self._buses + [self.drives.bus, self.simulator.bus]:
+                bus.shutdown()
+            if self.log is not None:
+                self.log.close()
+
+    def __enter__(self) -> "SimulatorHandle":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def start_simulated_system(cfg, initial_q: Sequence[float] | None = None,
+                           faults: Iterable[FaultSpec] = (), log_path: Path | None = None,
+                           stepped: bool = True, channel: str | None = None
+                           ) -> tuple[CiA402Drives, SimulatorHandle]:
+    """The simulated drives and the CiA 402 master on one fresh virtual CAN channel.
+
+    Returns ``(drives, handle)``: ``drives`` is the :class:`CiA402Drives` the loop uses
+    (not yet configured); ``handle.close()`` tears everything down.  ``stepped=True``:
+    the simulator answers each SYNC inside ``drives.write`` (deterministic, as fast as
+    the CPU allows); ``stepped=False``: it runs in a receive thread (real time).
+    ``log_path`` (.log/.asc/.blf) records every frame on the bus, SDO/NMT/heartbeat included.
+    ``initial_q`` (axis units) is where the drives stand; default the middle of the joint limits.
+    """
+    channel = channel or f"athena-sim-{uuid.uuid4().hex[:12]}"
+    log = CanLogger(channel, log_path) if log_path is not None else None   # first: sees everything
+    sim_bus = can.Bus(interface="virtual", channel=channel)
+    master_bus = can.Bus(interface="virtual", channel=channel)
+    sim = DriveSimulator(cfg, sim_bus, faults=faults, initial_q=initial_q)
+    drives = CiA402Drives(cfg, master_bus, peer=sim if stepped else None)
+    if not stepped:
+        sim.tick_source = lambda: drives.sync_tick
+    sim.boot()
+    if not stepped:
+        sim.start()
+    return drives, SimulatorHandle(sim, drives, channel, log, stepped)
