@@ -253,6 +253,8 @@ class WatchdogConfig:
     kinematic_margin_mm: float
     input_timeout_s: float
     max_consecutive_overruns: int
+    limit_clearance_mm: float   # rest this far inside workspace/joint limits (tip distance)
+    slowdown_time_s: float      # approach speed toward a boundary <= distance / this
 
 
 @dataclass(frozen=True)
@@ -476,7 +478,9 @@ def parse_config(data: Any, source: str = "<config>") -> RobotConfig:
     watchdog = WatchdogConfig(w.number("det_warn", positive=True), w.number("det_stop", positive=True),
                               w.number("kinematic_margin_mm", non_negative=True),
                               w.number("input_timeout_s", positive=True),
-                              w.integer("max_consecutive_overruns", minimum=1))
+                              w.integer("max_consecutive_overruns", minimum=1),
+                              w.number("limit_clearance_mm", non_negative=True),
+                              w.number("slowdown_time_s", positive=True))
     if not watchdog.det_stop < watchdog.det_warn:
         raise w.error("det_stop", watchdog.det_stop, f"less than watchdog.det_warn ({watchdog.det_warn})")
     w.finish()

@@ -62,6 +62,8 @@ watchdog:
   det_warn: 0.05           # normalised |det A| below which speed is scaled down
   det_stop: 0.02           # normalised |det A| below which the robot stops
   kinematic_margin_mm: 2.0 # stop this far before a reachability boundary
+  limit_clearance_mm: 0.5  # come to rest at least this far (tip) inside workspace and joint limits
+  slowdown_time_s: 0.5     # near a boundary: approach speed <= remaining distance / this
   input_timeout_s: 0.5     # no input report for this long while deflected: fault
   max_consecutive_overruns: 5
 
