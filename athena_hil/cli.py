@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import re
 import sys
 
 from . import config as config_mod
@@ -79,6 +81,112 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise UserError(str(exc)) from None
 
 
+# --------------------------------------------------------------------------- ik / fk
+EXIT_UNREACHABLE = 3   # ik: the tip is outside the workspace; fk: no tip for the joint values
+
+
+def _finite_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number (NaN and inf are refused)")
+    return value
+
+
+def _accept_negative_numbers(p: argparse.ArgumentParser) -> None:
+    # argparse (before 3.13) takes "-1e2" or "-inf" for an option; these parsers have no
+    # option that looks like a number, so let them through to the positionals (and
+    # _finite_float refuses -inf/-nan by name instead of a puzzling "arguments are required").
+    p._negative_number_matcher = re.compile(r"^-(\d|\.\d|inf|nan)", re.IGNORECASE)
+
+
+def _json_number(value):
+    """None for a value JSON cannot hold (an undefined margin is -inf)."""
+    return value if value is not None and math.isfinite(value) else None
+
+
+def _add_ik(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "ik", help="inverse kinematics of one tip: q1..q3, det(A), reachability margins",
+        description="Closed-form IKM of the tip X Y Z (mm, RCM at the origin), docs/kinematics.md.",
+        epilog=f"exit status: 0 reachable; {EXIT_UNREACHABLE} unreachable (q is null, the failing "
+               f"conditions are named); {EXIT_USAGE_ERROR} bad arguments or config")
+    for axis in "XYZ":
+        p.add_argument(axis.lower(), type=_finite_float, metavar=axis, help=f"tip {axis} in mm")
+    p.add_argument("--config", default=str(config_mod.DEFAULT_CONFIG_PATH), help="robot.yaml")
+    p.add_argument("--json", action="store_true", help="print as JSON")
+    _accept_negative_numbers(p)
+    p.set_defaults(func=_cmd_ik)
+
+
+def _cmd_ik(args: argparse.Namespace) -> int:
+    from .kinematics import CONDITIONS, Kinematics
+
+    kin = Kinematics.from_config(config_mod.load_config(args.config))
+    tip = (args.x, args.y, args.z)
+    d = kin.diagnose(tip)
+    q = [float(v) for v in kin.ik(tip)] if d.reachable else None
+    conditions = [CONDITIONS[n] for n in d.failing] or ([] if d.reachable else ["on a boundary to float precision"])
+    report = {"tip_mm": list(tip), "reachable": d.reachable, "q": q,
+              "det_A": d.det_A, "det_A_normalised": d.det_A_normalised,
+              "condition_number": d.condition_number, "failing": list(d.failing),
+              "conditions": conditions,
+              "margins": {name: _json_number(m) for name, m in d.margins_mm.items()}}
+    if args.json:
+        print(json.dumps(report, indent=2, allow_nan=False))
+    else:
+        print(f"tip_mm: {tip[0]:g} {tip[1]:g} {tip[2]:g}")
+        if q is not None:
+            print(f"q1_mm: {q[0]:.6f}  q2_mm: {q[1]:.6f}  q3_rad: {q[2]:.8f}")
+            print(f"det_A: {d.det_A:.6g} (mm/rad units)  det_A_normalised: {d.det_A_normalised:.6g}  "
+                  f"condition_number: {d.condition_number:.6g}")
+            print("reachable: yes")
+        else:
+            print("reachable: NO, fails " + "; ".join(conditions))
+        print("margins_mm (> 0 inside): " + "  ".join(
+            f"{name} {'undefined' if m is None else format(m, '.6g')}" for name, m in report["margins"].items()))
+    return 0 if d.reachable else EXIT_UNREACHABLE
+
+
+def _add_fk(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "fk", help="forward kinematics: the tip for joint values q1 q2 q3 (Newton)",
+        description="Tip (mm) whose IKM is Q1 (mm) Q2 (mm) Q3 (rad), by Newton with A from --guess.",
+        epilog=f"exit status: 0 solved; {EXIT_UNREACHABLE} no tip found (no solution or no convergence); "
+               f"{EXIT_USAGE_ERROR} bad arguments or config")
+    for name, unit in (("Q1", "mm"), ("Q2", "mm"), ("Q3", "rad")):
+        p.add_argument(name.lower(), type=_finite_float, metavar=name, help=f"{name} in {unit}")
+    p.add_argument("--guess", type=_finite_float, nargs=3, metavar=("X", "Y", "Z"),
+                   help="start tip in mm (default: initial_tip_mm of the config)")
+    p.add_argument("--config", default=str(config_mod.DEFAULT_CONFIG_PATH), help="robot.yaml")
+    p.add_argument("--json", action="store_true", help="print as JSON")
+    _accept_negative_numbers(p)
+    p.set_defaults(func=_cmd_fk)
+
+
+def _cmd_fk(args: argparse.Namespace) -> int:
+    from .kinematics import FKError, Kinematics
+
+    kin = Kinematics.from_config(config_mod.load_config(args.config))
+    q = [args.q1, args.q2, args.q3]
+    try:
+        tip = [float(v) for v in kin.fk(q, tip_guess_mm=args.guess)]
+    except FKError as exc:
+        if args.json:
+            print(json.dumps({"q": q, "tip_mm": None, "error": str(exc)}, indent=2))
+        print(f"athena-hil fk: error: {exc}", file=sys.stderr)
+        return EXIT_UNREACHABLE
+    residual = max(abs(a - b) for a, b in zip(kin.ik(tip), q))
+    if args.json:
+        print(json.dumps({"q": q, "tip_mm": tip, "ik_residual": residual}, indent=2, allow_nan=False))
+    else:
+        print(f"tip_mm: {tip[0]:.9f} {tip[1]:.9f} {tip[2]:.9f}")
+        print(f"ik_residual: {residual:.3g} (max |ik(tip) - q|, mm or rad)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="athena-hil",
@@ -89,7 +197,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-_SUBCOMMANDS = [_add_check_config, _add_run]
+_SUBCOMMANDS = [_add_check_config, _add_ik, _add_fk, _add_run]
 
 
 def main(argv: list[str] | None = None) -> int:
