@@ -290,6 +290,7 @@ class DrivesConfig:
     sdo_timeout_s: float
     state_timeout_s: float
     axes: tuple[AxisDrive, ...]
+    velocity_feedback: bool = False             # TPDO2: 0x606C velocity actual
 
 
 @dataclass(frozen=True)
@@ -329,7 +330,9 @@ class RobotConfig:
         timing = _timing_from(
             self.source, 1.0 / rate_hz, self.timing.input_period_s, self.timing.accel_time_s,
             key="timing.setpoint_period_s (from --rate-hz)")
-        return dataclasses.replace(self, timing=timing)
+        cfg = dataclasses.replace(self, timing=timing)
+        check_bus_load(cfg, key="bus.bitrate (at --rate-hz)")
+        return dataclasses.replace(cfg, warnings=tuple(config_warnings(cfg)))
 
 
 # --------------------------------------------------------------------------- parsing
@@ -440,7 +443,8 @@ def _parse_drives(root: Section) -> DrivesConfig:
         sec.boolean("velocity_feedforward"),
         sec.number("sdo_timeout_s", positive=True),
         sec.number("state_timeout_s", positive=True),
-        tuple(axes))
+        tuple(axes),
+        sec.boolean("velocity_feedback", default=False))
     sec.finish()
     return drives
 
@@ -517,7 +521,21 @@ def parse_config(data: Any, source: str = "<config>") -> RobotConfig:
 
     cfg = RobotConfig(source, geometry, kin, timing, command, tip, limits, watchdog, loop,
                       drives, bus, simulator)
+    check_bus_load(cfg)
     return dataclasses.replace(cfg, warnings=tuple(config_warnings(cfg)))
+
+
+def check_bus_load(cfg: RobotConfig, key: str = "bus.bitrate") -> None:
+    """Refuse a configuration whose worst-case cyclic CAN traffic exceeds 80 % of the bitrate."""
+    from drivers.busload import REFUSE_FRACTION, config_bus_load
+
+    load = config_bus_load(cfg)
+    if load.fraction > REFUSE_FRACTION:
+        raise ConfigError(
+            f"{cfg.source}: key '{key}': the cyclic CAN traffic at t_s = "
+            f"{cfg.timing.setpoint_period_s:g} s needs {load.describe()}, expected at most "
+            f"{REFUSE_FRACTION:.0%}: lower the rate, raise drives.feedback_period_s "
+            "(feedback every n-th SYNC) or the bitrate")
 
 
 def config_warnings(cfg: RobotConfig) -> list[str]:
@@ -540,6 +558,12 @@ def config_warnings(cfg: RobotConfig) -> list[str]:
                     f"{cfg.source}: {name}: the change {v_from:g} -> {v_to:g} {unit} cannot be made "
                     f"with a_max = {a_lim:g} and bounded jerk within dt = {dt:g} s (needs |dv| < {a_lim * dt:g} {unit}); "
                     f"the smoother stretches that transition to {plan.ticks} ticks ({plan.duration_s:g} s)")
+    from drivers.busload import WARN_FRACTION, config_bus_load
+
+    load = config_bus_load(cfg)
+    if load.fraction > WARN_FRACTION:
+        out.append(f"{cfg.source}: bus: the cyclic CAN traffic needs {load.describe()}, "
+                   f"above {WARN_FRACTION:.0%}: little room for SDO, EMCY and retransmissions")
     if cfg.limits.placeholder:
         out.append(f"{cfg.source}: limits.placeholder is true: the joint and workspace limits are "
                    "placeholders, not the real robot's")

@@ -81,6 +81,7 @@ drives:
   heartbeat_producer_s: 0.1    # 0x1017
   following_error_window: [1.0, 1.0, 0.02, 0.05]   # 0x6065, in axis units (mm, mm, rad, rad)
   velocity_feedforward: false  # RPDO2: 0x60B1 from Q-dot
+  velocity_feedback: false     # TPDO2: 0x606C velocity actual with the feedback
   sdo_timeout_s: 0.5
   state_timeout_s: 0.5         # CiA 402 state change must be seen this fast
   axes:

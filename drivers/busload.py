@@ -91,3 +91,13 @@ def bus_load(*, setpoint_period_s: float, feedback_period_s: float, n_drives: in
     if velocity_feedback:
         per_s["TPDO2"] = n_drives * bits(TPDO2_BYTES) / (n * t_s)
     return BusLoad(bitrate, per_s, n)
+
+
+def config_bus_load(cfg) -> BusLoad:
+    """:func:`bus_load` of a :class:`athena_hil.config.RobotConfig`."""
+    d = cfg.drives
+    return bus_load(setpoint_period_s=cfg.timing.setpoint_period_s,
+                    feedback_period_s=d.feedback_period_s, n_drives=len(d.axes),
+                    bitrate=cfg.bus.bitrate, velocity_feedforward=d.velocity_feedforward,
+                    velocity_feedback=d.velocity_feedback,
+                    heartbeat_producer_s=d.heartbeat_producer_s)
