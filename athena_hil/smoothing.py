@@ -33,6 +33,8 @@ from typing import NamedTuple, Sequence
 # Relative margin for the infeasible boundary |dv| = a_lim * T (zero ramp time):
 # the same threshold config warnings use.
 _FEASIBLE_MARGIN = 1e-12
+# A target below this (axis units per second: 1 nm/s, 1 nrad/s) is rest.
+V_REST = 1e-6
 # Jerk of stretched transitions, in units of a_lim / dt (see module docstring).
 STRETCH_JERK_FACTOR = 4.0
 
@@ -105,7 +107,7 @@ def _shape(a0: float, dv: float, a_lim: float, T: float):
     seed Eq. 8 (Eq. 7 when a0 = 0).
     """
     m = dv / T
-    peak = m + math.sqrt((m - 0.5 * a0) ** 2 + 0.25 * a0 * a0)
+    peak = m + math.hypot(m - 0.5 * a0, 0.5 * a0)      # hypot: no underflow of the squares
     if peak < a_lim:
         span = 2.0 * peak - a0          # = jerk * T
         if span <= 0.0:                 # dv = a0 = 0: nothing to do
@@ -178,6 +180,8 @@ def _solve(v0: float, a0: float, v_target: float, a_lim: float, accel_ticks: int
         v += dur * (a + 0.5 * j * dur)
         a = a_end
         t += dur
+    if not pieces:      # only for differences at the edge of float range: nothing to move
+        return a_lim, 0, 0.0, "none", 0.0, 0.0, 0.0, 0.0, 0.0, (), 0.0
     return a_lim, ticks, T, kind, peak, jerk, t_up, t_const, t_down, tuple(pieces), dp
 
 
@@ -224,10 +228,12 @@ class AxisSmoother:
         """Command a new velocity; plans only if it differs from the current target.
 
         The transition's limit is the larger of the previous target's a_max and
-        ``a_max`` (and |a| now).  A zero target has no a_max of its own: pass
+        ``a_max`` (and |a| now).  |v_target| < V_REST counts as 0.  A zero target has no a_max of its own: pass
         the a_max of the level being left or 0.0; rest is stored with 0.0, so
         a later start from rest is limited by the new level's a_max only.
         """
+        if abs(v_target) < V_REST:
+            v_target = 0.0
         if v_target == self.target:
             return
         if not (math.isfinite(v_target) and math.isfinite(a_max) and a_max >= 0.0):
@@ -244,6 +250,7 @@ class AxisSmoother:
         self._ticks = ticks
         if not ticks:             # already there with a = 0
             self.v = v_target
+            self.a = 0.0
             return
         self._raw = raw
         self._plan_start = (v, a, v_target)

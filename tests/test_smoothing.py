@@ -92,10 +92,10 @@ def run(axis_events, total_ticks, accel_ticks=N_DT, period=T_S, p0=0.0):
     plans = []
     for k in range(total_ticks):
         if k in axis_events:
-            before = ax.plan
+            before = ax.target
             ax.set_target(*axis_events[k])
-            if ax.plan is not None and ax.plan is not before:
-                plans.append((k, ax.plan))
+            if ax.target != before:
+                plans.append((k, ax.plan))      # None: the target needed no transition
         samples.append(ax.step())
     return samples, plans
 
@@ -104,6 +104,8 @@ def check_invariants(samples, plans, period=T_S):
     """Every invariant of the issue over one run."""
     active = [None] * len(samples)
     for idx, (k0, plan) in enumerate(plans):
+        if plan is None:
+            continue
         end = plans[idx + 1][0] if idx + 1 < len(plans) else None
         last = k0 + plan.ticks
         for k in range(k0 + 1, min(last, end) + 1 if end is not None else last + 1):
@@ -200,7 +202,7 @@ def test_too_much_dv_is_stretched_to_the_shortest_tick_count(v0, v1, a_max):
 def test_target_change_at_an_arbitrary_tick():
     samples, plans = run({3: (5.0, 30.0), 7: (2.5, 30.0), 8: (4.0, 30.0), 29: (0.0, 30.0)}, 120)
     check_invariants(samples, plans)
-    assert [k for k, _ in plans] == [3, 7, 8, 29]
+    assert [k for k, p in plans if p is not None] == [3, 7, 8, 29]
 
 
 def test_same_target_does_not_replan():
@@ -286,7 +288,7 @@ def test_cumulative_trapezoid_agrees_with_exact_position():
     trapz = 0.0
     bound = 0.0
     worst = 0.0
-    jmax = max(p.jerk for _, p in plans)
+    jmax = max(p.jerk for _, p in plans if p is not None)
     for k in range(1, len(samples)):
         trapz += 0.5 * (samples[k - 1][1] + samples[k][1]) * T_S
         bound += jmax * T_S ** 3 / 12
