@@ -187,6 +187,57 @@ def _cmd_fk(args: argparse.Namespace) -> int:
     return 0
 
 
+# --------------------------------------------------------------------------- sim-drives
+def _add_sim_drives(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "sim-drives", help="run the four simulated CiA 402 drives on a CAN bus (e.g. SocketCAN vcan0)",
+        description="The virtual-CAN drive simulator as its own process: nodes q1..q4 of the "
+                    "config answer SDO, NMT, SYNC and PDOs like the real drives. Runs until "
+                    "Ctrl-C (or --duration-s). Set-up of vcan0: see docs/drives.md.")
+    p.add_argument("--config", default=str(config_mod.DEFAULT_CONFIG_PATH), help="robot.yaml")
+    p.add_argument("--interface", help="python-can interface (default: bus.interface of the config)")
+    p.add_argument("--channel", help="CAN channel (default: bus.channel of the config)")
+    p.add_argument("--bitrate", type=int, help="bit/s (default: bus.bitrate of the config)")
+    p.add_argument("--rate-hz", type=_finite_float, help="setpoint rate for fault times (default: config)")
+    p.add_argument("--fault", action="append", default=[], metavar="KIND@TIME[:NODE][=PARAM]",
+                   help="inject a fault; TIME counts from the first SYNC (repeatable)")
+    p.add_argument("--initial-q", nargs=4, type=_finite_float,
+                   metavar=("Q1_MM", "Q2_MM", "Q3_RAD", "Q4_RAD"),
+                   help="where the drives stand at start (default: middle of the joint limits)")
+    p.add_argument("--duration-s", type=_finite_float, help="stop after this long (default: Ctrl-C)")
+    p.set_defaults(func=_cmd_sim_drives)
+
+
+def _cmd_sim_drives(args: argparse.Namespace) -> int:
+    import can
+
+    from drivers.base import parse_fault
+    from drivers.simulator import run_simulator
+
+    cfg = config_mod.load_config(args.config)
+    if args.rate_hz is not None:
+        cfg = cfg.with_rate(args.rate_hz)
+    nodes = [a.node_id for a in cfg.drives.axes]
+    try:
+        faults = [parse_fault(text, cfg.timing.setpoint_period_s, nodes) for text in args.fault]
+    except ValueError as exc:
+        raise UserError(f"--fault: {exc}") from None
+    interface = args.interface or cfg.bus.interface
+    channel = args.channel or cfg.bus.channel
+    print(f"athena-hil sim-drives: nodes {nodes} on {interface} {channel}; Ctrl-C stops",
+          file=sys.stderr)
+    try:
+        sim = run_simulator(cfg, interface=interface, channel=channel,
+                            bitrate=args.bitrate or cfg.bus.bitrate, faults=faults,
+                            initial_q=args.initial_q, duration_s=args.duration_s)
+    except KeyboardInterrupt:
+        return 0
+    except (can.CanError, OSError, ValueError, ImportError) as exc:
+        raise UserError(f"cannot run the simulator on {interface} {channel}: {exc}") from None
+    print(f"athena-hil sim-drives: {sim.sync_count} SYNCs served", file=sys.stderr)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="athena-hil",
@@ -197,7 +248,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-_SUBCOMMANDS = [_add_check_config, _add_ik, _add_fk, _add_run]
+_SUBCOMMANDS = [_add_check_config, _add_ik, _add_fk, _add_run, _add_sim_drives]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -230,6 +230,7 @@ class DriveMonitor:
     """
 
     EMCY_FOLLOWING_ERROR = 0x8611
+    EMCY_POSITION_LIMIT = 0x8612      # CiA 402: reference limit
 
     def __init__(self, scales: Sequence[AxisScale], windows: Sequence[float], t_s: float,
                  feedback_divisor: int, heartbeat_producer_s: float | None):

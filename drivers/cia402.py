@@ -69,13 +69,14 @@ class SteppedPeer(Protocol):
 
 
 def interpolation_period_encoding(period_s: float) -> tuple[int, int]:
-    """0x60C2 (value u8, index i8) with period = value * 10**index, coarsest index first."""
-    for index in (-3, -4, -5, -6):
+    """0x60C2 (value u8, index i8) with period = value * 10**index; ms (index -3) preferred,
+    then finer, then coarser units."""
+    for index in (-3, -4, -5, -6, -2, -1, 0):
         value = period_s * 10.0 ** -index
         if abs(value - round(value)) <= 1e-6 * value and 1 <= round(value) <= 255:
             return round(value), index
     raise ValueError(f"interpolation period {period_s!r} s cannot be written to 0x60C2 "
-                     "as value (1..255) x 10^index (index -3..-6)")
+                     "as value (1..255) x 10^index (index -6..0)")
 
 
 @dataclass(frozen=True)

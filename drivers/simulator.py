@@ -36,12 +36,12 @@ import canopen
 from canopen.nmt import NmtSlave
 from canopen.sdo import SdoAbortedError
 
-from .base import (INT32_MAX, INT32_MIN, AxisScale, FaultSpec, PowerState, SW_FAULT,
-                   SW_FOLLOWING_ERROR, axis_scales)
+from .base import (INT32_MAX, INT32_MIN, SW_FOLLOWING_ERROR, AxisScale, DriveMonitor, FaultSpec,
+                   PowerState, axis_scales)
 from .cia402 import (COB_HEARTBEAT, COB_SYNC, EDS_PATH, MODE_CSP, CiA402Drives)
 
-EMCY_FOLLOWING_ERROR = 0x8611
-EMCY_POSITION_LIMIT = 0x8612        # CiA 402: reference limit
+EMCY_FOLLOWING_ERROR = DriveMonitor.EMCY_FOLLOWING_ERROR
+EMCY_POSITION_LIMIT = DriveMonitor.EMCY_POSITION_LIMIT
 EMCY_PDO_LENGTH = 0x8210            # CiA 301: PDO not processed due to length error
 EMCY_PARAMETER = 0x6320             # CiA 301: parameter error
 ABORT_CANNOT_STORE = 0x08000020
@@ -607,3 +607,31 @@ def start_simulated_system(cfg, initial_q: Sequence[float] | None = None,
     if not stepped:
         sim.start()
     return drives, SimulatorHandle(sim, drives, channel, log, stepped)
+
+
+def run_simulator(cfg, *, interface: str, channel: str, bitrate: int | None = None,
+                  faults: Iterable[FaultSpec] = (), initial_q: Sequence[float] | None = None,
+                  duration_s: float | None = None, stop: threading.Event | None = None) -> DriveSimulator:
+    """The simulated drives as a stand-alone node set on any python-can bus (``athena-hil
+    sim-drives``): boot, then serve until ``stop`` is set or ``duration_s`` has passed.
+    Fault ticks count SYNCs from the first SYNC seen.  Raises OSError/can.CanError if the
+    bus cannot be opened."""
+    kwargs = {"interface": interface, "channel": channel}
+    if bitrate is not None and interface != "virtual":
+        kwargs["bitrate"] = bitrate
+    bus = can.Bus(**kwargs)
+    try:
+        sim = DriveSimulator(cfg, bus, faults=faults, initial_q=initial_q)
+        sim.boot()
+        stop = stop or threading.Event()
+        timer = threading.Timer(duration_s, stop.set) if duration_s is not None else None
+        if timer:
+            timer.start()
+        try:
+            sim.serve_forever(stop)
+        finally:
+            if timer:
+                timer.cancel()
+        return sim
+    finally:
+        bus.shutdown()

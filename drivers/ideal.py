@@ -1,0 +1,136 @@
+"""Ideal in-process drives: no CAN, perfect tracking, for fast unit tests of the loop.
+
+Every accepted setpoint is the position at once (the feedback of tick k is the
+target of tick k).  The setpoint validation, the power states reported in the
+statusword and the detection rules are the real ones (``drivers.base``), so the
+loop's reactions can be tested without a bus.  Faults: ``emcy``,
+``heartbeat_stop``, ``tpdo_stop``, ``bus_silence``, ``following_error`` (the axis
+stalls), ``position_limit``; the CAN-level ones (``tpdo_delay``, ``rpdo_drop``,
+``sdo_refuse``) need the simulator.
+"""
+
+from __future__ import annotations
+
+from typing import Iterable, Sequence
+
+from .base import (AxisFeedback, DriveError, DriveEvent, DriveEventKind, DriveMonitor, Drives,
+                   FaultSpec, SetpointRefused, axis_scales, feedback_divisor)
+
+_SW_SWITCH_ON_DISABLED = 0x0250
+_SW_READY = 0x0231
+_SW_ENABLED = 0x1237
+_SW_QUICK_STOP = 0x0217
+_SW_FAULT = 0x0218
+_SUPPORTED = ("emcy", "heartbeat_stop", "tpdo_stop", "bus_silence", "following_error",
+              "position_limit")
+
+
+class IdealDrives(Drives):
+    """Four perfect drives behind the :class:`Drives` interface."""
+
+    def __init__(self, cfg, initial_q: Sequence[float] | None = None,
+                 faults: Iterable[FaultSpec] = ()):
+        self.scales = axis_scales(cfg)
+        self.t_s = cfg.timing.setpoint_period_s
+        self.monitor = DriveMonitor(self.scales, cfg.drives.following_error_window, self.t_s,
+                                    feedback_divisor(cfg), cfg.drives.heartbeat_producer_s)
+        self.positions = list(initial_q if initial_q is not None else
+                              [(lo + hi) / 2 for lo, hi in cfg.limits.joints.position])
+        self.statuswords = [_SW_SWITCH_ON_DISABLED] * len(self.scales)
+        self.heartbeat_every = max(1, round(cfg.drives.heartbeat_producer_s / self.t_s))
+        self.pending = list(faults)
+        for f in self.pending:
+            if f.kind not in _SUPPORTED:
+                raise ValueError(f"fault {f.kind} is not modelled by IdealDrives (supported: "
+                                 f"{', '.join(_SUPPORTED)}); use drivers.simulator")
+        self.silent_feedback = [False] * len(self.scales)
+        self.silent_heartbeat = [False] * len(self.scales)
+        self.stalled = [False] * len(self.scales)
+        self.counters = {"setpoints_sent": 0, "setpoints_refused": 0, "unexpected_frames": 0}
+        self._configured = False
+        self._now = 0
+
+    def configure(self) -> None:
+        self._configured = True
+
+    def enable(self, tick: int, *, fault_reset: bool = False) -> tuple[float, float, float, float]:
+        if not self._configured:
+            raise DriveError("enable() before configure(): the drives are not configured")
+        for i, sw in enumerate(self.statuswords):
+            if sw == _SW_FAULT and not fault_reset:
+                raise DriveError(f"node {self.scales[i].node_id} ({self.scales[i].axis}): in FAULT, "
+                                 "expected SWITCH ON DISABLED; enable(fault_reset=True) resets it")
+        self.statuswords = [_SW_ENABLED] * len(self.scales)
+        self._now = tick
+        self._report(tick)
+        self.monitor.set_expect_enabled(True)
+        self.monitor.start_watch(tick)
+        return tuple(self.positions)
+
+    def write(self, tick: int, q: Sequence[float], dq: Sequence[float] | None = None) -> None:
+        if len(q) != len(self.scales):
+            raise ValueError(f"write: expected {len(self.scales)} positions, got {len(q)}")
+        try:
+            for s, v in zip(self.scales, q):
+                s.to_counts(v)
+            for s, v in zip(self.scales, dq or ()):
+                s.velocity_to_counts(v)
+        except SetpointRefused as exc:
+            self.counters["setpoints_refused"] += 1
+            self.monitor.event(DriveEventKind.LIMIT_REFUSED, self.monitor.index_of(exc.node_id),
+                               tick, str(exc))
+            raise
+        self._now = tick
+        self._apply_faults(tick)
+        for i, v in enumerate(q):
+            if self.statuswords[i] == _SW_ENABLED and not self.stalled[i]:
+                self.positions[i] = float(v)
+        self.monitor.on_target(tick, q)
+        self.counters["setpoints_sent"] += 1
+        self._report(tick)
+
+    def _apply_faults(self, tick: int) -> None:
+        for f in [f for f in self.pending if tick >= f.at_tick]:
+            self.pending.remove(f)
+            for i, s in enumerate(self.scales):
+                if not f.applies_to(s.node_id):
+                    continue
+                if f.kind in ("emcy", "position_limit"):
+                    code = int(f.value) if f.kind == "emcy" else DriveMonitor.EMCY_POSITION_LIMIT
+                    self.statuswords[i] = _SW_FAULT
+                    self.monitor.on_emcy(i, tick, code, 0x01, "injected")
+                elif f.kind == "following_error":
+                    self.stalled[i] = True
+                if f.kind in ("tpdo_stop", "bus_silence"):
+                    self.silent_feedback[i] = True
+                if f.kind in ("heartbeat_stop", "bus_silence"):
+                    self.silent_heartbeat[i] = True
+
+    def _report(self, tick: int) -> None:
+        for i in range(len(self.scales)):
+            if not self.silent_feedback[i]:
+                self.monitor.on_feedback(i, tick, self.statuswords[i], self.positions[i])
+            if not self.silent_heartbeat[i] and tick % self.heartbeat_every == 0:
+                self.monitor.on_heartbeat(i, tick, 5)
+
+    def feedback(self) -> tuple[AxisFeedback, ...]:
+        return self.monitor.feedback(self._now)
+
+    def poll_events(self, tick: int) -> list[DriveEvent]:
+        self._now = max(self._now, tick)
+        self.monitor.check(tick)
+        return self.monitor.take_events()
+
+    def quick_stop(self) -> None:
+        self.monitor.set_expect_enabled(False)
+        self.statuswords = [_SW_QUICK_STOP if sw == _SW_ENABLED else sw for sw in self.statuswords]
+        self._report(self._now)
+
+    def disable(self) -> None:
+        self.monitor.set_expect_enabled(False)
+        self.statuswords = [sw if sw == _SW_FAULT else _SW_READY for sw in self.statuswords]
+        self._report(self._now)
+
+    def close(self) -> None:
+        if any(sw in (_SW_ENABLED, _SW_QUICK_STOP) for sw in self.statuswords):
+            self.disable()
