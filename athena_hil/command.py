@@ -20,8 +20,8 @@ or a value that is not a number is not a deflection: it maps to 0 and is counted
 from __future__ import annotations
 
 import math
-from numbers import Real
 from dataclasses import dataclass
+from numbers import Real
 from typing import Sequence
 
 from .config import CommandConfig, Staircase
