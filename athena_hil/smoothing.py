@@ -12,7 +12,7 @@ dt (seed Note 1).  The rules, derived in ``docs/smoothing.md``:
 * too little dv for a_lim within dt: no hold, a lower peak, still exactly dt.
 * too much dv (|dv| >= a_lim * dt in the mirrored frame, e.g. -10 -> +10):
   the transition is stretched to the shortest whole number of ticks whose
-  trapezoid at |a_peak| <= a_lim has a jerk <= ``stretch_jerk`` = 4 a_lim / dt
+  trapezoid at |a_peak| <= a_lim has a jerk <= STRETCH_JERK_FACTOR * a_lim / dt
   (the jerk of a seed Eq. 7 transition that holds a_lim for half of dt).
 * the limit of a transition is a_lim = max(a_max of the previous target,
   a_max of the new target, |a0|): the last term keeps a continuous when a
@@ -30,10 +30,9 @@ import math
 from dataclasses import dataclass
 from typing import NamedTuple, Sequence
 
-# Relative margin for the infeasible boundary |dv| = a_lim * T (zero ramp time):
-# the same threshold config warnings use.
+# Relative margin for the infeasible boundary |dv| = a_lim * T (zero ramp time).
 _FEASIBLE_MARGIN = 1e-12
-# A target below this (axis units per second: 1 nm/s, 1 nrad/s) is rest.
+# A target below this (axis units per second: 1 nm/s, 1 urad/s) is rest.
 V_REST = 1e-6
 # Jerk of stretched transitions, in units of a_lim / dt (see module docstring).
 STRETCH_JERK_FACTOR = 4.0
@@ -356,9 +355,9 @@ class SmootherOutput(NamedTuple):
 class Smoother:
     """Three Cartesian axes (mm) and an optional q4 channel (rad), stepped together.
 
-    Change targets through :meth:`set_targets` / :meth:`set_axis_target` (they
-    wake the smoother up; while every channel is at rest :meth:`step` returns
-    the same output object without touching any state).
+    While every channel is at rest :meth:`step` returns the same output object
+    without touching any state; a target set on any channel (through
+    :meth:`set_targets`, :meth:`set_axis_target` or an axis directly) moves it again.
     """
 
     def __init__(self, timing, initial_position: Sequence[float], q4_channel: bool):
@@ -395,9 +394,9 @@ class Smoother:
 
     def step(self) -> SmootherOutput:
         """Advance all channels one tick; return the state at the new tick."""
-        if self._idle:
-            return self._out
         x, y, z = self.axes
+        if self._idle and not (x._ticks or y._ticks or z._ticks or self.q4._ticks):
+            return self._out
         px, vx, ax = x.step()
         py, vy, ay = y.step()
         pz, vz, az = z.step()

@@ -340,3 +340,12 @@ def test_smoother_axes_and_q4_channel():
     out = no_q4.step()
     assert (out.q4_rad, out.dq4_rad_s, out.ddq4_rad_s2) == (0.0, 0.0, 0.0)
     assert out.ax_mm_s2 > 0.0
+
+
+def test_smoother_wakes_up_for_a_target_set_on_an_axis_directly():
+    cfg = load_config()
+    sm = Smoother(cfg.timing, (0.0, 0.0, 0.0), q4_channel=False)
+    rest = sm.step()
+    assert sm.step() is rest                      # idle: the same output, nothing recomputed
+    sm.axes[1].set_target(5.0, 30.0)
+    assert sm.step().vy_mm_s > 0.0
