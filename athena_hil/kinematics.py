@@ -404,14 +404,16 @@ class Kinematics:
         failing = _failing(m)
         if failing:
             return Reachability(False, failing, m)
+        # The closed form (or numpy's last bit in jacobian) may still refuse a tip whose
+        # margins are > 0 by a few ulps, or its derivatives may overflow there.
+        det = cond = math.nan
         s = self._pose(x, y, z)
-        try:
-            if s is None:   # margins > 0 but the closed form disagrees in the last bit
-                raise UnreachableError((x, y, z), (), m, detail="on a boundary to float precision")
+        if s is not None:
             det = _det_a(self._p, s)
-            cond = float(np.linalg.cond(np.diag([1.0, 1.0, self._p.row3_mm]) @ self.jacobian((x, y, z))))
-        except UnreachableError:
-            det = cond = math.nan
+            try:
+                cond = float(np.linalg.cond(np.diag([1.0, 1.0, self._p.row3_mm]) @ self.jacobian((x, y, z))))
+            except UnreachableError:
+                pass
         if not (math.isfinite(det) and math.isfinite(cond)):
             # Within float precision of a boundary: not reachable, no numbers to show.
             return Reachability(False, (), m)
