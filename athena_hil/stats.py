@@ -1,0 +1,531 @@
+"""Timing-jitter and input-delay statistics of a recorded run (``athena-hil stats``).
+
+Reads ``timing.csv``, ``summary.json`` and, for real-time runs, ``can.log`` of
+a run directory written by ``athena-hil run`` and gives, each with count, min,
+mean, median, p99, p999 and max (a cyclictest-like table, or JSON):
+
+- ``wake_latency_us``: ``wake_ns - deadline_ns`` of every cycle;
+- ``period_jitter_us``: ``wake_ns[i] - wake_ns[i-1]`` minus the nominal period,
+  for consecutive cycles only (pairs across a skipped deadline are left out
+  and counted in ``period_pairs_excluded``);
+- ``compute_us``: ``sent_ns - wake_ns``, from the wake-up to the SYNC having
+  been written (input, every stage, the setpoint and SYNC writes; not the
+  recording);
+- ``sync_jitter_us``: the interval between consecutive SYNC frames (0x080) of
+  ``can.log`` minus the nominal period, in the loop's cyclic phase only (SYNCs
+  from the first cycle's wake-up to the last one's send), between SYNCs of
+  consecutive cycles only (others counted in ``sync_pairs_excluded``);
+- ``input_delay_ms``: from each new input change (``input_change_ns`` of a
+  sampled cycle that differs from the previous one) to the first RPDO1 frame
+  of that cycle: from ``can.log`` in real-time runs, ``compute_done_ns`` in
+  stepped runs (the log's wall-clock timestamps do not follow a simulated
+  clock); ``input_delay_source`` says which.
+
+Beside them: ``cycles``, ``overruns``, ``skipped_deadlines``,
+``nominal_period_us`` and ``note2_estimate_ms`` = T_S + t_s + median compute,
+the seed's Note 2 estimate of d_I, next to the measured delay.
+
+Percentiles are nearest-rank (the smallest sample with at least p % of the
+samples at or below it), so every reported figure is a measured sample; with
+fewer than 1000 samples p999 is the max.  The median is the middle sample (the
+mean of the two middle ones for an even count).
+
+A record that is missing, truncated or not a run's raises
+:class:`RunRecordError` with one line naming the file and the problem.
+"""
+
+from __future__ import annotations
+
+import argparse
+import bisect
+import json
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+from .recorder import RecorderError, read_csv_rows
+
+TIMING_FILE = "timing.csv"
+SUMMARY_FILE = "summary.json"
+CAN_LOG_FILE = "can.log"
+TIMING_COLUMNS = ("tick", "deadline_ns", "wake_ns", "compute_done_ns", "sent_ns", "frames_sent",
+                  "input_sampled", "input_change_ns", "input_age_ns", "reports_drained")
+SYNC_ID = 0x080
+RPDO1_IDS = range(0x201, 0x280)        # 0x200 + node id 1..127 (CiA 301 predefined set)
+# can.log (candump) timestamps have 1 µs resolution; a frame may appear up to that
+# much before the loop-clock instant it was written at.
+LOG_RESOLUTION_NS = 1_000
+PERCENTILE_METHOD = "nearest-rank (p999 = max below 1000 samples)"
+MEDIAN_METHOD = "middle sample (mean of the two middle samples for an even count)"
+
+# name -> (unit, ns per unit, table label)
+RECORDS = {
+    "wake_latency_us": ("us", 1e3, "wake latency"),
+    "period_jitter_us": ("us", 1e3, "period jitter"),
+    "compute_us": ("us", 1e3, "compute (wake->SYNC)"),
+    "sync_jitter_us": ("us", 1e3, "SYNC jitter (bus)"),
+    "input_delay_ms": ("ms", 1e6, "input delay"),
+}
+STAT_KEYS = ("min", "mean", "median", "p99", "p999", "max")
+
+
+class StatsError(Exception):
+    """The statistics cannot be produced; the message says why (one line)."""
+
+
+class RunRecordError(StatsError):
+    """A run's files are missing, truncated or foreign; the message names the file."""
+
+
+# --------------------------------------------------------------------------- statistics
+def percentile_nearest_rank(sorted_values: Sequence, numerator: int, denominator: int):
+    """The nearest-rank percentile ``numerator/denominator`` of non-empty ascending values.
+
+    Integer arithmetic for the rank (ceil(p * n)), so p99 of 100 samples is the 99th.
+    """
+    n = len(sorted_values)
+    rank = max(1, -(-numerator * n // denominator))
+    return sorted_values[rank - 1]
+
+
+def summarise(samples_ns: Sequence[int], ns_per_unit: float) -> dict:
+    """count, min, mean, median, p99, p999, max of integer-ns samples, in the unit; None when empty."""
+    n = len(samples_ns)
+    if n == 0:
+        return {"count": 0, **{k: None for k in STAT_KEYS}}
+    s = sorted(samples_ns)
+    mid = n // 2
+    median_ns = s[mid] if n % 2 else (s[mid - 1] + s[mid]) / 2
+    return {
+        "count": n,
+        "min": s[0] / ns_per_unit,
+        "mean": math.fsum(s) / n / ns_per_unit,
+        "median": median_ns / ns_per_unit,
+        "p99": percentile_nearest_rank(s, 99, 100) / ns_per_unit,
+        "p999": percentile_nearest_rank(s, 999, 1000) / ns_per_unit,
+        "max": s[-1] / ns_per_unit,
+    }
+
+
+@dataclass(frozen=True)
+class Record:
+    """One measured quantity: its samples in integer ns and how they were obtained."""
+    name: str
+    samples_ns: tuple[int, ...]
+    source: str
+
+    @property
+    def unit(self) -> str:
+        return RECORDS[self.name][0]
+
+    @property
+    def values(self) -> list[float]:
+        """The samples in the record's unit."""
+        scale = RECORDS[self.name][1]
+        return [v / scale for v in self.samples_ns]
+
+    def stats(self) -> dict:
+        return summarise(self.samples_ns, RECORDS[self.name][1])
+
+
+@dataclass(frozen=True)
+class TimingReport:
+    """The statistics of one run: the records, the scalars beside them, and warnings."""
+    run_dir: Path
+    records: dict[str, Record]
+    scalars: dict
+    warnings: tuple[str, ...]
+
+    def as_dict(self) -> dict:
+        """JSON-ready: each record's statistics under its name, the scalars, the methods."""
+        out: dict = {"run_dir": str(self.run_dir)}
+        for name, rec in self.records.items():
+            out[name] = rec.stats()
+        out.update(self.scalars)
+        out["sources"] = {name: rec.source for name, rec in self.records.items()}
+        out["percentile_method"] = PERCENTILE_METHOD
+        out["median_method"] = MEDIAN_METHOD
+        out["warnings"] = list(self.warnings)
+        return out
+
+
+# --------------------------------------------------------------------------- reading a run
+def _number(summary: dict, key: str, path: Path, *, integer: bool = False, positive: bool = False):
+    if key not in summary:
+        raise RunRecordError(f"{path}: not a run summary: missing key {key!r}")
+    value = summary[key]
+    ok_type = int if integer else (int, float)
+    if isinstance(value, bool) or not isinstance(value, ok_type) or not math.isfinite(value):
+        kind = "an integer" if integer else "a finite number"
+        raise RunRecordError(f"{path}: {key} = {value!r}, expected {kind}")
+    if (positive and value <= 0) or value < 0:
+        raise RunRecordError(f"{path}: {key} = {value!r}, expected {'> 0' if positive else '>= 0'}")
+    return value
+
+
+def load_summary(path: Path) -> dict:
+    """The keys of summary.json the statistics need, validated."""
+    path = Path(path)
+    try:
+        summary = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise RunRecordError(f"{path}: file not found (a run writes it when it ends; "
+                             "was the run killed?)") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise RunRecordError(f"{path}: cannot read: {exc}") from None
+    except json.JSONDecodeError as exc:
+        raise RunRecordError(f"{path}: not JSON: {exc.msg} at line {exc.lineno}") from None
+    if not isinstance(summary, dict):
+        raise RunRecordError(f"{path}: not a run summary: expected a JSON object")
+    out = {
+        "rate_hz": _number(summary, "rate_hz", path, positive=True),
+        "setpoint_period_s": _number(summary, "setpoint_period_s", path, positive=True),
+        "input_period_s": _number(summary, "input_period_s", path, positive=True),
+        "cycles": _number(summary, "cycles", path, integer=True),
+        "overruns": _number(summary, "overruns", path, integer=True),
+        "skipped_deadlines": _number(summary, "skipped_deadlines", path, integer=True),
+    }
+    mode = summary.get("mode")
+    if not isinstance(mode, str) or not mode.endswith((" real-time", " stepped")):
+        raise RunRecordError(f"{path}: mode = {mode!r}, expected e.g. 'sim real-time', "
+                             "'sim stepped' or 'hardware real-time'")
+    out["mode"] = mode
+    out["real_time"] = mode.endswith(" real-time")
+    if out["real_time"]:
+        offset = summary.get("monotonic_to_wall_offset_ns")
+        if isinstance(offset, bool) or not isinstance(offset, int):
+            raise RunRecordError(f"{path}: monotonic_to_wall_offset_ns = {offset!r}, expected an "
+                                 "integer (needed to put can.log on the loop clock)")
+        out["monotonic_to_wall_offset_ns"] = offset
+    return out
+
+
+@dataclass(frozen=True)
+class TimingRows:
+    """timing.csv as integer columns (ns on the loop clock)."""
+    tick: list[int]
+    deadline_ns: list[int]
+    wake_ns: list[int]
+    compute_done_ns: list[int]
+    sent_ns: list[int]
+    input_sampled: list[int]
+    input_change_ns: list[int]
+
+
+def load_timing(path: Path, period_ns: int) -> TimingRows:
+    """timing.csv, checked: integers, consecutive ticks, deadlines on the period grid, ordered times."""
+    path = Path(path)
+    try:
+        _, rows = read_csv_rows(path, TIMING_COLUMNS)
+    except RecorderError as exc:
+        raise RunRecordError(str(exc)) from None
+    if not rows:
+        raise RunRecordError(f"{path}: no cycles recorded (an empty run)")
+    names = ("tick", "deadline_ns", "wake_ns", "compute_done_ns", "sent_ns",
+             "input_sampled", "input_change_ns")
+    cols: dict[str, list[int]] = {n: [] for n in names}
+    for i, row in enumerate(rows):
+        for n in names:
+            text = row[n]
+            try:
+                cols[n].append(int(text))
+            except ValueError:
+                raise RunRecordError(f"{path}: line {i + 2}: {n} = {text!r}, expected an "
+                                     "integer") from None
+    t = TimingRows(**cols)
+    for i in range(len(rows)):
+        line = i + 2
+        d, w, c, s = t.deadline_ns[i], t.wake_ns[i], t.compute_done_ns[i], t.sent_ns[i]
+        if not d <= w <= c <= s:
+            raise RunRecordError(
+                f"{path}: line {line}: expected deadline_ns <= wake_ns <= compute_done_ns <= "
+                f"sent_ns, found {d}, {w}, {c}, {s}")
+        if t.input_sampled[i] not in (0, 1):
+            raise RunRecordError(f"{path}: line {line}: input_sampled = {t.input_sampled[i]}, "
+                                 "expected 0 or 1")
+        if i == 0:
+            continue
+        if t.tick[i] != t.tick[i - 1] + 1:
+            raise RunRecordError(f"{path}: line {line}: tick {t.tick[i]} follows tick "
+                                 f"{t.tick[i - 1]}: rows are missing or out of order")
+        gap = d - t.deadline_ns[i - 1]
+        if gap <= 0:
+            raise RunRecordError(f"{path}: line {line}: deadline_ns {d} does not increase "
+                                 f"(previous {t.deadline_ns[i - 1]})")
+        if gap % period_ns:
+            raise RunRecordError(
+                f"{path}: line {line}: deadline gap of {gap} ns is not a multiple of the period "
+                f"{period_ns} ns (setpoint_period_s of summary.json)")
+    return t
+
+
+def load_bus_times(path: Path, offset_ns: int) -> tuple[list[int], list[int]]:
+    """Loop-clock ns of the SYNC and of the RPDO1 frames of a can.log, each ascending.
+
+    The log's wall-clock seconds (1 µs resolution) are taken to integer µs and
+    moved onto CLOCK_MONOTONIC by ``offset_ns`` (summary.json's
+    ``monotonic_to_wall_offset_ns``).
+    """
+    import can
+
+    path = Path(path)
+    if not path.is_file():
+        raise RunRecordError(f"{path}: file not found (every run logs its bus there)")
+    sync_ns: list[int] = []
+    rpdo_ns: list[int] = []
+    frames = 0
+    try:
+        with can.LogReader(path) as reader:
+            for msg in reader:
+                frames += 1
+                if msg.is_error_frame or msg.is_extended_id or msg.is_remote_frame:
+                    continue
+                if not math.isfinite(msg.timestamp):
+                    raise ValueError(f"timestamp {msg.timestamp!r}")
+                t_ns = round(msg.timestamp * 1e6) * 1000 - offset_ns
+                if msg.arbitration_id == SYNC_ID:
+                    sync_ns.append(t_ns)
+                elif msg.arbitration_id in RPDO1_IDS:
+                    rpdo_ns.append(t_ns)
+    except (ValueError, IndexError, KeyError, UnicodeDecodeError) as exc:
+        raise RunRecordError(f"{path}: not a python-can log: cannot parse the frame after "
+                             f"{frames} frames: {exc}") from None
+    except OSError as exc:
+        raise RunRecordError(f"{path}: cannot read: {exc}") from None
+    if frames == 0:
+        raise RunRecordError(f"{path}: no frames logged (a real-time run logs every frame on "
+                             "its bus)")
+    sync_ns.sort()
+    rpdo_ns.sort()
+    return sync_ns, rpdo_ns
+
+
+# --------------------------------------------------------------------------- analysis
+def _cycle_of(wake_ns: list[int], t_ns: int) -> int:
+    """Index of the cycle a frame at loop time ``t_ns`` belongs to (-1: before the first)."""
+    return bisect.bisect_right(wake_ns, t_ns + LOG_RESOLUTION_NS) - 1
+
+
+def _sync_jitter(t: TimingRows, sync_ns: list[int], period_ns: int) -> tuple[list[int], dict]:
+    first = t.wake_ns[0] - LOG_RESOLUTION_NS
+    last = t.sent_ns[-1] + LOG_RESOLUTION_NS
+    cyclic = [s for s in sync_ns if first <= s <= last]
+    samples, excluded, outside = [], 0, 0
+    prev_cycle = prev_t = None
+    for s in cyclic:
+        i = _cycle_of(t.wake_ns, s)
+        if not t.compute_done_ns[i] - LOG_RESOLUTION_NS <= s <= t.sent_ns[i] + LOG_RESOLUTION_NS:
+            outside += 1
+        if prev_cycle is not None:
+            if i == prev_cycle + 1 and t.deadline_ns[i] - t.deadline_ns[prev_cycle] == period_ns:
+                samples.append(s - prev_t - period_ns)
+            else:
+                excluded += 1
+        prev_cycle, prev_t = i, s
+    return samples, {"sync_frames_cyclic": len(cyclic), "sync_frames_total": len(sync_ns),
+                     "sync_pairs_excluded": excluded, "sync_outside_cycle_window": outside}
+
+
+def _new_changes(t: TimingRows) -> list[int]:
+    """Row indices of sampled cycles whose input_change_ns is a new change."""
+    out, last = [], None
+    for i, (sampled, change) in enumerate(zip(t.input_sampled, t.input_change_ns)):
+        if sampled and change >= 0:
+            if change != last:
+                out.append(i)
+            last = change
+    return out
+
+
+def _input_delay(t: TimingRows, rows: list[int], rpdo_ns: list[int] | None,
+                 period_ns: int) -> tuple[list[int], int]:
+    """Delays (ns) from each change to the cycle's first RPDO1; and how many had none."""
+    delays, unmatched = [], 0
+    for i in rows:
+        change = t.input_change_ns[i]
+        if rpdo_ns is None:
+            delays.append(t.compute_done_ns[i] - change)
+            continue
+        lo = t.compute_done_ns[i] - LOG_RESOLUTION_NS
+        hi = t.wake_ns[i + 1] if i + 1 < len(t.wake_ns) else t.compute_done_ns[i] + period_ns
+        j = bisect.bisect_left(rpdo_ns, lo)
+        if j < len(rpdo_ns) and rpdo_ns[j] < hi:
+            delays.append(rpdo_ns[j] - change)
+        else:
+            unmatched += 1
+    return delays, unmatched
+
+
+def analyse_run(run_dir: Path) -> TimingReport:
+    """Read a run directory and compute every record; raises RunRecordError on a bad record."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise RunRecordError(f"{run_dir}: not a run directory (not found or not a directory)")
+    summary = load_summary(run_dir / SUMMARY_FILE)
+    period_ns = round(summary["setpoint_period_s"] * 1e9)
+    timing_path = run_dir / TIMING_FILE
+    t = load_timing(timing_path, period_ns)
+    n = len(t.tick)
+    if n != summary["cycles"]:
+        raise RunRecordError(f"{timing_path}: {n} rows, but {SUMMARY_FILE} counts "
+                             f"{summary['cycles']} cycles (a truncated or foreign record)")
+    warnings = []
+
+    wake = [w - d for w, d in zip(t.wake_ns, t.deadline_ns)]
+    compute = [s - w for s, w in zip(t.sent_ns, t.wake_ns)]
+    jitter, pairs_excluded, skipped = [], 0, 0
+    for i in range(1, n):
+        steps = (t.deadline_ns[i] - t.deadline_ns[i - 1]) // period_ns
+        if steps == 1:
+            jitter.append(t.wake_ns[i] - t.wake_ns[i - 1] - period_ns)
+        else:
+            pairs_excluded += 1
+            skipped += steps - 1
+    if skipped != summary["skipped_deadlines"]:
+        warnings.append(f"{timing_path} shows {skipped} skipped deadlines, {SUMMARY_FILE} "
+                        f"counts {summary['skipped_deadlines']}")
+
+    changes = _new_changes(t)
+    scalars = {
+        "mode": summary["mode"], "rate_hz": summary["rate_hz"], "cycles": n,
+        "overruns": summary["overruns"], "skipped_deadlines": skipped,
+        "nominal_period_us": period_ns / 1e3,
+        "period_pairs_excluded": pairs_excluded,
+    }
+    if summary["real_time"]:
+        sync_ns, rpdo_ns = load_bus_times(run_dir / CAN_LOG_FILE,
+                                          summary["monotonic_to_wall_offset_ns"])
+        sync, sync_info = _sync_jitter(t, sync_ns, period_ns)
+        scalars.update(sync_info)
+        sync_source = (f"{CAN_LOG_FILE} SYNC (0x080) timestamps, 1 us resolution, moved onto "
+                       "the loop clock by monotonic_to_wall_offset_ns")
+        if not sync_info["sync_frames_cyclic"]:
+            warnings.append(f"{run_dir / CAN_LOG_FILE}: no SYNC frame falls within the loop's "
+                            "cycles (is monotonic_to_wall_offset_ns right?)")
+        elif sync_info["sync_outside_cycle_window"]:
+            warnings.append(f"{sync_info['sync_outside_cycle_window']} SYNC frames lie outside "
+                            "their cycle's compute_done_ns..sent_ns (clock offset drift?)")
+        delays, unmatched = _input_delay(t, changes, rpdo_ns, period_ns)
+        delay_source = (f"{CAN_LOG_FILE}: first RPDO1 (0x201..0x27F) frame of the cycle "
+                        "(at or after compute_done_ns, before the next wake-up)")
+        if unmatched:
+            warnings.append(f"{unmatched} input changes have no RPDO1 frame in their cycle "
+                            f"in {CAN_LOG_FILE}")
+    else:
+        sync = []
+        sync_source = ("not measured: stepped run (simulated clock; the wall-clock timestamps "
+                       f"of {CAN_LOG_FILE} do not follow it)")
+        delays, unmatched = _input_delay(t, changes, None, period_ns)
+        delay_source = ("timing.csv compute_done_ns (stepped run: the first RPDO1 is written "
+                        "right after it on the simulated clock)")
+
+    records = {
+        "wake_latency_us": Record("wake_latency_us", tuple(wake), "timing.csv wake_ns - deadline_ns"),
+        "period_jitter_us": Record("period_jitter_us", tuple(jitter),
+                                   "timing.csv consecutive wake_ns minus the nominal period, "
+                                   "pairs across a skipped deadline excluded"),
+        "compute_us": Record("compute_us", tuple(compute),
+                             "timing.csv sent_ns - wake_ns (wake-up to SYNC written)"),
+        "sync_jitter_us": Record("sync_jitter_us", tuple(sync), sync_source),
+        "input_delay_ms": Record("input_delay_ms", tuple(delays), delay_source),
+    }
+    compute_median_s = records["compute_us"].stats()["median"] / 1e6
+    scalars.update({
+        "input_changes": len(changes),
+        "input_delay_unmatched": unmatched,
+        "input_delay_source": delay_source,
+        "note2_estimate_ms": (summary["input_period_s"] + summary["setpoint_period_s"]
+                              + compute_median_s) * 1e3,
+        "note2_estimate_method": "T_S + t_s + median compute_us (seed Note 2: d_I >= T_S)",
+    })
+    return TimingReport(run_dir, records, scalars, tuple(warnings))
+
+
+# --------------------------------------------------------------------------- output
+def _fmt(value) -> str:
+    return "-" if value is None else f"{value:.3f}"
+
+
+def format_table(report: TimingReport) -> str:
+    """A cyclictest-like table: one row per record, then the scalars and the methods."""
+    s = report.scalars
+    lines = [
+        f"run {report.run_dir}: {s['mode']}, {s['rate_hz']:g} Hz "
+        f"(nominal period {s['nominal_period_us']:.3f} us)",
+        f"cycles {s['cycles']}  overruns {s['overruns']}  skipped deadlines "
+        f"{s['skipped_deadlines']}",
+        f"{'record':<18} {'unit':<4} {'count':>7} " + " ".join(f"{k:>10}" for k in STAT_KEYS),
+    ]
+    for name, rec in report.records.items():
+        st = rec.stats()
+        lines.append(f"{name:<18} {rec.unit:<4} {st['count']:>7} "
+                     + " ".join(f"{_fmt(st[k]):>10}" for k in STAT_KEYS))
+    d = report.records["input_delay_ms"].stats()
+    lines.append(f"input delay d_I: measured median {_fmt(d['median'])} ms, p99 {_fmt(d['p99'])} ms "
+                 f"over {s['input_changes']} changes; Note 2 estimate "
+                 f"{s['note2_estimate_ms']:.3f} ms ({s['note2_estimate_method']})")
+    for name, rec in report.records.items():
+        lines.append(f"  {name}: {rec.source}")
+    lines.append(f"percentiles: {PERCENTILE_METHOD}; median: {MEDIAN_METHOD}")
+    lines.extend(f"warning: {w}" for w in report.warnings)
+    return "\n".join(lines)
+
+
+def plot_histograms(report: TimingReport, path: Path) -> None:
+    """Histograms of every record with log-scale counts (as cyclictest's are read), to a PNG."""
+    try:
+        from matplotlib.figure import Figure
+    except ImportError:
+        raise StatsError("--plot needs matplotlib: pip install 'athena-hil[plot]'") from None
+    fig = Figure(figsize=(15, 8), layout="constrained")
+    axes = fig.subplots(2, 3).ravel()
+    for ax, (name, rec) in zip(axes, report.records.items()):
+        ax.set_title(f"{RECORDS[name][2]} ({rec.stats()['count']} samples)")
+        ax.set_xlabel(rec.unit)
+        ax.set_ylabel("count")
+        if rec.samples_ns:
+            ax.hist(rec.values, bins=100, log=True)
+        else:
+            ax.text(0.5, 0.5, "no samples", ha="center", va="center", transform=ax.transAxes)
+    axes[-1].axis("off")
+    s = report.scalars
+    fig.suptitle(f"{report.run_dir}: {s['mode']}, {s['rate_hz']:g} Hz, {s['cycles']} cycles, "
+                 f"{s['overruns']} overruns")
+    try:
+        fig.savefig(path, dpi=100)
+    except OSError as exc:
+        raise StatsError(f"{path}: cannot write the plot: {exc.strerror or exc}") from None
+
+
+# --------------------------------------------------------------------------- command line
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The options shared by ``athena-hil stats`` and ``tools/timing_stats.py``."""
+    p.add_argument("run_dir", metavar="RUN_DIR", help="a run directory of `athena-hil run --out`")
+    p.add_argument("--json", action="store_true", help="print the records as one JSON object")
+    p.add_argument("--plot", metavar="FILE.png", help="write histograms with log-scale counts")
+
+
+def run_stats(args: argparse.Namespace) -> int:
+    """Print the table (or JSON) and write the plot; raises StatsError (one line) on failure."""
+    report = analyse_run(Path(args.run_dir))
+    if args.json:
+        print(json.dumps(report.as_dict(), indent=2, allow_nan=False))
+    else:
+        print(format_table(report))
+    if args.plot:
+        plot_histograms(report, Path(args.plot))
+    return 0
+
+
+def main(argv: list[str] | None = None, prog: str = "timing_stats.py") -> int:
+    """Entry point of ``tools/timing_stats.py``: exit 0, or 2 with a one-line error."""
+    p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n", 1)[0])
+    add_arguments(p)
+    args = p.parse_args(argv)
+    try:
+        return run_stats(args)
+    except StatsError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
