@@ -238,6 +238,28 @@ def _cmd_sim_drives(args: argparse.Namespace) -> int:
     return 0
 
 
+# --------------------------------------------------------------------------- stats
+def _add_stats(sub: argparse._SubParsersAction) -> None:
+    from . import stats
+
+    p = sub.add_parser(
+        "stats", help="timing-jitter and input-delay statistics of a recorded run",
+        description="Wake latency, period jitter, compute time, SYNC jitter on the bus and input "
+                    "delay of a run directory (timing.csv, summary.json, can.log), as a "
+                    "cyclictest-like table. Same as tools/timing_stats.py.")
+    stats.add_arguments(p)
+    p.set_defaults(func=_cmd_stats)
+
+
+def _cmd_stats(args: argparse.Namespace) -> int:
+    from .stats import StatsError, run_stats
+
+    try:
+        return run_stats(args)
+    except StatsError as exc:
+        raise UserError(str(exc)) from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="athena-hil",
@@ -248,7 +270,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-_SUBCOMMANDS = [_add_check_config, _add_ik, _add_fk, _add_run, _add_sim_drives]
+_SUBCOMMANDS = [_add_check_config, _add_ik, _add_fk, _add_run, _add_sim_drives, _add_stats]
 
 
 def main(argv: list[str] | None = None) -> int:
