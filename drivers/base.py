@@ -502,7 +502,8 @@ class Drives(abc.ABC):
 
     @abc.abstractmethod
     def disable(self) -> None:
-        """Controlword SHUTDOWN (0x06) to every drive, now: power stage off."""
+        """Power stage off on every drive, now: SHUTDOWN (0x06), or DISABLE VOLTAGE (0x00)
+        after a quick stop."""
 
     @abc.abstractmethod
     def close(self) -> None:

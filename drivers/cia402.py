@@ -484,8 +484,10 @@ class CiA402Drives(Drives):
         self._stop_with(CW_QUICK_STOP)
 
     def disable(self) -> None:
-        """Controlword 0x06 (shutdown: power stage off) to every drive with an immediate SYNC."""
-        self._stop_with(CW_SHUTDOWN)
+        """Power stage off on every drive, with an immediate SYNC: controlword 0x06 (shutdown ->
+        READY TO SWITCH ON), or 0x00 (disable voltage -> SWITCH ON DISABLED) after a quick
+        stop, since CiA 402 leaves QUICK STOP ACTIVE only by disable voltage."""
+        self._stop_with(CW_DISABLE_VOLTAGE if self._controlword == CW_QUICK_STOP else CW_SHUTDOWN)
 
     def _stop_with(self, controlword: int) -> None:
         self.monitor.set_expect_enabled(False)

@@ -128,7 +128,9 @@ class IdealDrives(Drives):
 
     def disable(self) -> None:
         self.monitor.set_expect_enabled(False)
-        self.statuswords = [sw if sw == _SW_FAULT else _SW_READY for sw in self.statuswords]
+        self.statuswords = [sw if sw == _SW_FAULT else
+                            _SW_SWITCH_ON_DISABLED if sw == _SW_QUICK_STOP else _SW_READY
+                            for sw in self.statuswords]
         self._report(self._now)
 
     def close(self) -> None:
