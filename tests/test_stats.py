@@ -183,6 +183,17 @@ def test_a_sync_outside_its_cycle_and_a_lost_rpdo_are_reported(tmp_path, rows):
     assert len(report["warnings"]) == 2
 
 
+def test_skipped_deadlines_disagreeing_with_the_summary_are_a_warning(tmp_path, rows, capsys):
+    run = write_run(tmp_path / "r", rows, frames=bus_frames(rows),
+                    summary_changes={"skipped_deadlines": 3})
+    report = analyse_run(run)
+    assert report.scalars["skipped_deadlines"] == 1          # what the record shows
+    assert report.warnings == (f"{run / 'timing.csv'} shows 1 skipped deadlines, "
+                               "summary.json counts 3",)
+    assert cli.main(["stats", str(run)]) == 0
+    assert "warning: " in capsys.readouterr().out
+
+
 # --------------------------------------------------------------------------- bad records
 def _drop_column(run: Path, column: str) -> None:
     lines = (run / "timing.csv").read_text().splitlines()
