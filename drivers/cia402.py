@@ -298,7 +298,9 @@ class CiA402Drives(Drives):
                     w == CW_ENABLE_OPERATION for w in words):
                 break
             for i, state in enumerate(states):
-                steps_in_state[i] = steps_in_state[i] + 1 if state is last_state[i] else 0
+                # Time spent waiting for a transition; a drive already enabled is not waiting.
+                waiting = state is last_state[i] and state is not PowerState.OPERATION_ENABLED
+                steps_in_state[i] = steps_in_state[i] + 1 if waiting else 0
                 last_state[i] = state
                 if steps_in_state[i] > max_syncs:
                     raise DriveError(

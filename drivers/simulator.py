@@ -138,7 +138,7 @@ class SimulatedAxisDrive:
         self.state = PowerState.SWITCH_ON_DISABLED
         self.rx = {0x6040: 0, 0x607A: round(self.position), 0x60B1: 0}  # latest RPDO values
         self.controlword = 0
-        self.target = self.position
+        self.target = self.previous_target = self.position
         self.velocity_offset = 0.0
         self.following_bit = False
         self.limit_bit = False
@@ -177,7 +177,9 @@ class SimulatedAxisDrive:
             raise SdoAbortedError(ABORT_VALUE_RANGE)    # synchronous PDOs only
         if index in (0x1600, 0x1601, 0x1A00, 0x1A01) and subindex >= 1 and value:
             allowed = _RPDO_OBJECTS if index < 0x1A00 else _TPDO_OBJECTS
-            if value >> 16 not in allowed or value & 0xFF != len(self.node.object_dictionary[value >> 16]):
+            index_mapped, sub_mapped, bits = value >> 16, (value >> 8) & 0xFF, value & 0xFF
+            if (index_mapped not in allowed or sub_mapped != 0
+                    or bits != len(self.node.object_dictionary[index_mapped])):
                 raise SdoAbortedError(ABORT_NOT_MAPPABLE)
         if index == 0x60C2 and subindex == 1 and value == 0:
             raise SdoAbortedError(ABORT_VALUE_RANGE)
@@ -245,7 +247,7 @@ class SimulatedAxisDrive:
         if operational:
             # Synchronous RPDOs act on SYNC: latch what arrived since the last one.
             self._step_state(self.rx[0x6040])
-            self.target = float(self.rx[0x607A])
+            self.previous_target, self.target = self.target, float(self.rx[0x607A])
             self.velocity_offset = float(self.rx[0x60B1])
             self._step_motor()
             self._check_limits()
@@ -305,10 +307,14 @@ class SimulatedAxisDrive:
             if self.stalled:
                 self.velocity = 0.0
                 return
-            # First-order lag of the bandwidth, discretised exactly over one period,
-            # plus the velocity feed-forward; then the acceleration and velocity limits.
-            goal = self.target + (self.position - self.target) * math.exp(-self.omega * dt)
-            wanted = (goal - self.position) / dt + self.velocity_offset
+            # Position loop of the bandwidth, x' = omega (r - x) + v_ff, solved exactly over
+            # one period with the target r interpolated linearly from the previous SYNC's
+            # (as a CSP drive does with 0x60C2); then the acceleration and velocity limits.
+            slope = (self.target - self.previous_target) / dt
+            offset = (self.velocity_offset - slope) / self.omega
+            goal = (self.target + offset + (self.position - self.previous_target - offset)
+                    * math.exp(-self.omega * dt))
+            wanted = (goal - self.position) / dt
             dv = max(-self.a_max * dt, min(self.a_max * dt, wanted - self.velocity))
             self.velocity = max(-self.v_max, min(self.v_max, self.velocity + dv))
         else:

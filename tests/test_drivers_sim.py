@@ -295,3 +295,42 @@ def test_frames_from_unknown_nodes_change_nothing_and_are_counted(system):
     assert len(events) == 4               # one event per CAN id (0x185 twice, 0x181 std + ext)
     # The cycle goes on unchanged.
     assert run(drives, 5, start=6) == []
+
+
+def test_velocity_feedforward_and_feedback_pdos(system, tmp_path):
+    import dataclasses
+    cfg = dataclasses.replace(CFG, drives=dataclasses.replace(
+        CFG.drives, velocity_feedforward=True, velocity_feedback=True))
+    log = tmp_path / "can.asc"
+    drives, handle = system(cfg=cfg, log_path=log)
+    v = (20.0, -10.0, 0.2, 0.3)
+    worst = 0.0
+    for k in range(1, 80):
+        fb = drives.feedback()
+        assert drives.poll_events(k) == []
+        if k > 10:      # after the start from rest (a velocity step, acceleration-limited)
+            worst = max(worst, abs(fb[0].position - ramp(k - 1)[0]))
+        drives.write(k, ramp(k), v)
+    assert [f.velocity for f in drives.feedback()] == pytest.approx(v, rel=1e-3)
+    # With the feed-forward the steady lag of the ramp (v / (2 pi 30 Hz) = 0.11 mm without) vanishes.
+    assert worst < 0.01
+    handle.close()
+    frames = [m for m in can.LogReader(str(log))]
+    rpdo2 = [m for m in frames if m.arbitration_id == 0x301]
+    assert struct.unpack("<i", bytes(rpdo2[-2].data))[0] == round(v[0] * CPU[0])
+
+
+def test_simulated_drive_refuses_what_it_cannot_do(system):
+    drives, handle = system()
+    net = canopen.Network(handle.open_bus())
+    notifier = can.Notifier(net.bus, net.listeners, timeout=0.01)
+    try:
+        with handle.simulator.serve_in_background():
+            node = net.add_node(1, str(EDS_PATH))
+            with pytest.raises(canopen.SdoAbortedError) as mode:
+                node.sdo[0x6060].raw = 1                       # profile position: not offered
+            with pytest.raises(canopen.SdoAbortedError) as mapping:
+                node.sdo[0x1A00][1].raw = 0x60770010           # torque: not mappable here
+    finally:
+        notifier.stop(1.0)
+    assert mode.value.code == 0x06090030 and mapping.value.code == 0x06040041
