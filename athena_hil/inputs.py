@@ -54,7 +54,8 @@ class InputSample:
     ``age_s`` is ``now_s`` minus the receive time of the newest device report
     (None for scripted inputs and before the first report).  ``reports_drained``
     is how many HID reports this sample consumed.  ``fault`` is None or a reason;
-    with a fault the deflection is zero.
+    with a fault the deflection is zero.  ``stale`` marks the one fault that can
+    clear (no report for too long while deflected); the others are latched.
     """
     tick: int
     deflection: Deflection
@@ -62,6 +63,7 @@ class InputSample:
     age_s: float | None
     reports_drained: int
     fault: str | None
+    stale: bool = False
 
 
 class InputSource(abc.ABC):
@@ -238,9 +240,10 @@ class SpaceMouseInput(InputSource):
         self._lost = f"space mouse lost: {reason}"
         self._close_device()
 
-    def _fault(self, tick: int, now_s: float, drained: int, reason: str) -> InputSample:
+    def _fault(self, tick: int, now_s: float, drained: int, reason: str,
+               stale: bool = False) -> InputSample:
         age = None if self._last_report_s is None else now_s - self._last_report_s
-        return InputSample(tick, ZERO_DEFLECTION, self._change_time_s, age, drained, reason)
+        return InputSample(tick, ZERO_DEFLECTION, self._change_time_s, age, drained, reason, stale)
 
     def sample(self, tick: int, now_s: float) -> InputSample:
         if not self._opened:
@@ -278,7 +281,7 @@ class SpaceMouseInput(InputSource):
             silent_s = now_s - self._last_report_s
             return self._fault(tick, now_s, 0,
                                f"space mouse: no report for {silent_s:.3f} s while deflected "
-                               f"(watchdog.input_timeout_s = {self.timeout_s:g} s)")
+                               f"(watchdog.input_timeout_s = {self.timeout_s:g} s)", stale=True)
         age = None if self._last_report_s is None else now_s - self._last_report_s
         return InputSample(tick, deflection, self._change_time_s, age, drained, None)
 

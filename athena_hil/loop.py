@@ -22,6 +22,8 @@ import sys
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
+from drivers.base import SetpointRefused
+
 from .command import CommandMapper
 from .config import RobotConfig
 from .inputs import InputSample, InputSource
@@ -29,7 +31,7 @@ from .kinematics import Kinematics, NonFiniteInputError, UnreachableError
 from .recorder import Recorder, StreamSpec
 from .smoothing import Smoother
 from .timebase import FixedRateScheduler
-from .watchdog import Watchdog, WatchdogState
+from .watchdog import StopKind, Watchdog, WatchdogState
 
 TRAJECTORY = StreamSpec("trajectory.csv", (
     # the contract of DESIGN.md, in its order
@@ -119,7 +121,6 @@ class ControlLoop:
         mapped = self.mapper.map((0.0, 0.0, 0.0, 0.0))
         sample = InputSample(0, (0.0, 0.0, 0.0, 0.0), None, None, 0, None)
         quick_stop_until: int | None = None
-        pending_drive_events: list = []
         stall_queue = list(self.loop_faults)
         stall_left = 0
         stall_ns = 0
@@ -148,13 +149,13 @@ class ControlLoop:
                 if reason is not None:
                     self.watchdog.request_stop(k, reason)
 
-                drive_events = pending_drive_events + self.drives.poll_events(k)
-                pending_drive_events = []
+                drive_events = self.drives.poll_events(k)
 
                 # -- 3/4: watchdog scaling feeds the smoother as targets
-                out = self.smoother.state()
+                stale = sample.stale
                 decision = self.watchdog.scale_targets(
-                    k, out, mapped, input_fault=sample.fault, drive_events=drive_events,
+                    k, self.smoother, mapped, input_fault=None if stale else sample.fault,
+                    input_stale=stale, drive_events=drive_events,
                     overruns_in_a_row=self.scheduler.overruns_in_a_row)
                 self.smoother.set_targets(decision.targets)
                 out = self.smoother.step()
@@ -167,23 +168,31 @@ class ControlLoop:
                     error = exc
                 check = self.watchdog.check_joints(k, out, joint_state, error)
 
-                # -- 7: setpoints then SYNC (held setpoint when the watchdog says so)
+                # -- 7: setpoints then SYNC; a held setpoint repeats the last one sent
+                frames_before = self.drives.counters["frames_sent"]
+                compute_done_ns = self.clock.now_ns()
                 if check.send:
                     js = joint_state
                     q = (js.q1_mm, js.q2_mm, js.q3_rad, out.q4_rad)
                     dq = (js.dq1_mm_s, js.dq2_mm_s, js.dq3_rad_s, out.dq4_rad_s)
-                    self.result.setpoints_sent += 1
                 else:
                     q, dq = self.last_q, None
+                if self.watchdog.state is WatchdogState.QUICK_STOP and quick_stop_until is None:
+                    # The quick stop itself carries this cycle's RPDOs and SYNC.
+                    self.drives.quick_stop()
+                    quick_stop_until = k + max(1, round(QUICK_STOP_HOLD_S / t.setpoint_period_s))
+                    self.result.stop_tick = k
                     self.result.setpoints_held += 1
-                frames_before = self.drives.counters["frames_sent"]
-                compute_done_ns = self.clock.now_ns()
-                try:
-                    self.drives.write(k, q, dq)
-                    self.last_q = q
-                except ValueError as exc:     # SetpointRefused: nothing was sent
-                    pending_drive_events.extend(self.drives.poll_events(k))
-                    self.watchdog.refused(k, str(exc))
+                else:
+                    try:
+                        self.drives.write(k, q, dq)
+                        self.last_q = q
+                        if check.send:
+                            self.result.setpoints_sent += 1
+                        else:
+                            self.result.setpoints_held += 1
+                    except SetpointRefused as exc:     # nothing was sent this tick
+                        self.watchdog.refused(k, str(exc))
                 sent_ns = self.clock.now_ns()
 
                 # -- 8: record
@@ -214,17 +223,14 @@ class ControlLoop:
                 for ev in self.watchdog.take_events():
                     rec(_EVENTS, (ev.tick, ev.tick * t.setpoint_period_s, ev.kind, ev.detail))
                     self.result.events.append(ev)
+                if self.result.stop_tick is None and self.watchdog.stop_kind is not StopKind.NONE:
+                    self.result.stop_tick = k
                 if self.status is not None:
                     self.status(k, self)
 
                 # -- end of the run: controlled stop done, or quick stop held long enough
-                if state is WatchdogState.QUICK_STOP:
-                    if quick_stop_until is None:
-                        self.drives.quick_stop()
-                        quick_stop_until = k + max(1, round(QUICK_STOP_HOLD_S / t.setpoint_period_s))
-                        self.result.stop_tick = k
-                    elif k >= quick_stop_until:
-                        break
+                if quick_stop_until is not None and k >= quick_stop_until:
+                    break
                 elif state is WatchdogState.STOPPED:
                     self.result.standstill_tick = k
                     break

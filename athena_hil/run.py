@@ -175,12 +175,13 @@ def _start_drives(args, cfg: RobotConfig, kin: Kinematics, scenario_tip, drive_f
             log_path=out / "can.log", stepped=args.fast)
         closer = handle.close
     else:
-        from drivers.cia402 import open_configured_drives
+        from drivers.cia402 import CiA402Drives
 
         try:
-            drives, closer = open_configured_drives(cfg, log_path=out / "can.log")
+            drives = CiA402Drives.from_config(cfg)
         except DriveError as exc:
             raise RunError(str(exc)) from None
+        closer = drives.close
     try:
         drives.configure()
         q_meas = drives.enable(0)
@@ -201,11 +202,11 @@ def bumpless_start(cfg: RobotConfig, kin: Kinematics, q_meas) -> tuple[float, fl
         tip = tuple(float(c) for c in kin.fk(q123, tip_guess_mm=cfg.initial_tip_mm))
     except FKError as exc:
         raise RunError(f"measured pose q = {q123} has no reachable tip: {exc}; refusing to enable") from None
-    problem = Watchdog(cfg, kin).start_problem(tip, tuple(float(c) for c in q_meas))
-    if problem is not None:
+    problems = Watchdog(cfg, kin).check_pose(tip, float(q_meas[3]))
+    if problems:
         raise RunError(f"measured pose q = {[round(c, 6) for c in q_meas]} (tip "
-                       f"{[round(c, 3) for c in tip]} mm) is outside the limits: {problem}; "
-                       "refusing to enable")
+                       f"{[round(c, 3) for c in tip]} mm) is outside the limits: "
+                       f"{'; '.join(problems)}; refusing to enable")
     return tip
 
 

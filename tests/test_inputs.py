@@ -150,6 +150,7 @@ def test_unplug_mid_run_is_a_latched_fault_with_zero_deflection():
     hid.unplug()
     s = src.sample(10, 0.1)          # must not raise
     assert s.fault is not None and s.fault.startswith("space mouse lost: read failed")
+    assert s.stale is False          # a lost device is latched, not stale
     assert "HIDException" in s.fault
     assert s.deflection == ZERO_DEFLECTION
     later = src.sample(20, 0.2)
@@ -177,6 +178,7 @@ def test_no_report_while_deflected_times_out_and_recovers():
     assert at_limit.fault is None and at_limit.deflection[2] == pytest.approx(0.5)
     s = src.sample(60, 0.6)
     assert s.fault is not None and "no report for 0.600 s while deflected" in s.fault
+    assert s.stale is True           # the one fault that can clear
     assert s.deflection == ZERO_DEFLECTION and s.age_s == pytest.approx(0.6)
     hid.push(translation_report(0, 0, -175))     # the device speaks again
     back = src.sample(70, 0.7)
