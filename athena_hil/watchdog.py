@@ -168,6 +168,7 @@ class Watchdog:
         self._a_last = [0.0, 0.0, 0.0, 0.0]
         self._stop_deadline: int | None = None
         self._announced: set[str] = set()
+        self._reported: set = set()
         self._js: JointState | None = None          # IKM of the smoother's current tip
         self._js_tip: tuple[float, float, float] | None = None
 
@@ -264,7 +265,15 @@ class Watchdog:
         return out
 
     def _latch(self, tick: int, kind: StopKind, event_kind: str, detail: str) -> None:
-        """Record the event and enter the stop it calls for (a quick stop overrides a controlled one)."""
+        """Record the event and enter the stop it calls for (a quick stop overrides a controlled one).
+
+        Once stopping, a condition that persists (a joint speed, an input fault) is
+        recorded once; drive events are distinct per node and always recorded.
+        """
+        key = (event_kind, detail) if event_kind.startswith("drive_") else event_kind
+        if self.state in _LATCHED and key in self._reported:
+            return
+        self._reported.add(key)
         self._event(tick, event_kind, detail)
         if kind is StopKind.NONE:
             return

@@ -502,3 +502,16 @@ def test_random_deflections_near_a_corner_never_cross(steps, corner):
         assert lo_l + CLEAR - CLEAR_USED <= l <= hi_l - CLEAR + CLEAR_USED
     assert max(max(abs(c) for c in a) for a in run.accels) <= A_TOP * (1 + 1e-9)
     assert all(s in (WatchdogState.RUNNING, WatchdogState.SLOWING) for s in run.states)
+
+
+def test_a_persisting_condition_is_recorded_once_while_stopping():
+    wd = Watchdog(CFG, KIN)
+    fast = dataclasses.replace(_state_at(X0), dq1_mm_s=2.0 * CFG.limits.joints.max_velocity[0])
+    for k in range(5):
+        wd.check_joints(k, _out(), fast)
+    sm = Smoother(CFG.timing, X0, False)
+    zero = CommandMapper(CFG.command).map((0.0, 0.0, 0.0))
+    for k in range(5):
+        wd.scale_targets(k, sm, zero, input_fault="space mouse lost: device closed")
+    kinds = [e.kind for e in wd.events]
+    assert kinds.count("joint_velocity_limit") == 1 and kinds.count("input_fault") == 1
