@@ -425,6 +425,20 @@ class Watchdog:
 
     def _margins_into(self, m: list[float], x: float, y: float, z: float, js: JointState) -> None:
         """Every boundary's margin at tip (x, y, z) with its IKM ``js`` (native units, > 0 inside)."""
+        self._workspace_into(m, x, y, z)
+        i = self._box_end
+        for value in self.kin.margins((x, y, z)).values():
+            m[i] = value
+            i += 1
+        for q, (lo, hi) in zip((js.q1_mm, js.q2_mm, js.q3_rad), self._qlim):
+            m[i] = q - lo
+            m[i + 1] = hi - q
+            i += 2
+        sign = self._det_sign or math.copysign(1.0, js.det_A_normalised)
+        m[i] = sign * js.det_A_normalised - self._det_stop - self._det_clear
+
+    def _workspace_into(self, m: list[float], x: float, y: float, z: float) -> None:
+        """The workspace limits' margins (mm): l_ins range, cone, box; no IKM needed."""
         l = math.sqrt(x * x + y * y + z * z)
         m[0] = l - self._l_ins[0]
         m[1] = self._l_ins[1] - l
@@ -438,15 +452,6 @@ class Watchdog:
                 m[i] = value - lo
                 m[i + 1] = hi - value
                 i += 2
-        for value in self.kin.margins((x, y, z)).values():
-            m[i] = value
-            i += 1
-        for q, (lo, hi) in zip((js.q1_mm, js.q2_mm, js.q3_rad), self._qlim):
-            m[i] = q - lo
-            m[i + 1] = hi - q
-            i += 2
-        sign = self._det_sign or math.copysign(1.0, js.det_A_normalised)
-        m[i] = sign * js.det_A_normalised - self._det_stop - self._det_clear
 
     def _refresh_gradients(self, x: float, y: float, z: float) -> None:
         """Forward differences of every margin at the tip (3 IKM + margin evaluations)."""
@@ -620,16 +625,19 @@ class Watchdog:
                 failing.append(j)
         if failing or all(self._box_first <= j < self._box_end for j in active):
             return failing       # box faces are planes: the linear check is exact
-        # The rest point, exactly: IKM and every margin.
+        # The rest point, exactly: the workspace margins, and the IKM ones if any is near.
         ex = axes[0].p + ext_t[0][2]
         ey = axes[1].p + ext_t[1][2]
         ez = axes[2].p + ext_t[2][2]
-        try:
-            js = self.kin.joint_state(ex, ey, ez, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-        except (UnreachableError, ValueError):
-            return active      # the rest point is out of reach: every nearby boundary counts
         mx, m = self._mx, self._m
-        self._margins_into(mx, ex, ey, ez, js)
+        if max(active) < self._box_end:
+            self._workspace_into(mx, ex, ey, ez)
+        else:
+            try:
+                js = self.kin.joint_state(ex, ey, ez, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+            except (UnreachableError, ValueError):
+                return active      # the rest point is out of reach: every nearby boundary counts
+            self._margins_into(mx, ex, ey, ez, js)
         for j in active:
             need = self._clear[j] * self._gn[j]
             if mx[j] < min(need, m[j]) - _EPS_MM:
