@@ -55,7 +55,8 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sim-initial-tip", type=float, nargs=3, metavar=("X", "Y", "Z"),
                    help="with --sim: the simulated drives start at this tip (mm)")
     p.add_argument("--fault", action="append", default=[], metavar="KIND@TIME[:NODE]",
-                   help="with --sim: inject a simulator fault (repeatable); also overrun@TIME")
+                   help="with --sim: inject a simulator fault (repeatable); also "
+                        "overrun@TIME[=COUNT] (loop stalls, with or without --sim)")
     p.add_argument("--out", metavar="DIR", help="run directory (default runs/<timestamp>/)")
     p.add_argument("--fast", action="store_true",
                    help="stepped clock: run as fast as the CPU allows (same code, simulated time)")
@@ -80,14 +81,7 @@ def _parse_faults(specs: list[str], cfg: RobotConfig, sim: bool):
     for text in specs:
         kind = text.split("@", 1)[0]
         if kind in LOOP_FAULT_KINDS:
-            at = text.split("@", 1)[1] if "@" in text else ""
-            try:
-                at_s = float(at)
-            except ValueError:
-                raise RunError(f"--fault {text!r}: expected {kind}@TIME with TIME in seconds") from None
-            if not (math.isfinite(at_s) and at_s >= 0):
-                raise RunError(f"--fault {text!r}: TIME must be a number of seconds >= 0")
-            loop_faults.append(LoopFault(kind, round(at_s / t_s)))
+            loop_faults.append(_parse_loop_fault(text, cfg))
             continue
         if not sim:
             raise RunError(f"--fault {text!r}: simulator faults need --sim")
@@ -96,6 +90,24 @@ def _parse_faults(specs: list[str], cfg: RobotConfig, sim: bool):
         except ValueError as exc:
             raise RunError(f"--fault {text!r}: {exc}") from None
     return drive_faults, loop_faults
+
+
+def _parse_loop_fault(text: str, cfg: RobotConfig):
+    """``overrun@TIME[=COUNT]``: COUNT cycles in a row (default: the watchdog's limit) each
+    stall the loop for 3 periods."""
+    from .loop import LoopFault
+
+    rest = text.split("@", 1)[1] if "@" in text else ""
+    at, _, count = rest.partition("=")
+    try:
+        at_s = float(at)
+        n = int(count) if count else cfg.watchdog.max_consecutive_overruns
+    except ValueError:
+        raise RunError(f"--fault {text!r}: expected overrun@TIME[=COUNT], TIME in s, "
+                       "COUNT a whole number") from None
+    if not (math.isfinite(at_s) and at_s >= 0 and n >= 1):
+        raise RunError(f"--fault {text!r}: TIME must be >= 0 s and COUNT >= 1")
+    return LoopFault("overrun", round(at_s / cfg.timing.setpoint_period_s), count=n)
 
 
 def _make_input(args, cfg: RobotConfig) -> InputSource:
