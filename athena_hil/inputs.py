@@ -77,6 +77,12 @@ class InputSource(abc.ABC):
     def open(self, start_time_s: float) -> None:
         """Acquire the source; tick 0 is at ``start_time_s`` on the loop's clock."""
 
+    def set_start_time(self, start_time_s: float) -> None:
+        """Move tick 0 to ``start_time_s``: a run opens its input before enabling the drives
+        (a missing device must refuse the run before anything is powered) and learns when
+        tick 0 is only after that."""
+        self._start_time_s = float(start_time_s)
+
     @abc.abstractmethod
     def sample(self, tick: int, now_s: float) -> InputSample:
         """The input at ``tick`` (clock time ``now_s``).  Never raises for device trouble."""

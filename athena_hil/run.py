@@ -247,8 +247,18 @@ def run_main(args: argparse.Namespace) -> int:
         if "placeholder" in w:
             print(f"warning: {w}", file=sys.stderr)
 
-    drives, close_drives, q_meas = _start_drives(
-        args, cfg, kin, scenario.initial_tip_mm if scenario else None, drive_faults, out)
+    try:
+        inputs.open(0.0)    # a missing space mouse refuses the run before the drives are enabled
+    except InputError as exc:
+        _remove_if_empty(out)
+        raise RunError(str(exc)) from None
+    try:
+        drives, close_drives, q_meas = _start_drives(
+            args, cfg, kin, scenario.initial_tip_mm if scenario else None, drive_faults, out)
+    except BaseException:
+        inputs.close()
+        _remove_if_empty(out)
+        raise
     recorder = None
     try:
         tip0 = bumpless_start(cfg, kin, q_meas)
@@ -260,7 +270,7 @@ def run_main(args: argparse.Namespace) -> int:
         period_ns = round(cfg.timing.setpoint_period_s * 1e9)
         start_ns = clock.now_ns() + period_ns
         scheduler = FixedRateScheduler(clock, period_ns, round(cfg.loop.spin_margin_s * 1e9), start_ns)
-        inputs.open(start_ns * 1e-9)
+        inputs.set_start_time(start_ns * 1e-9)
         status = _StatusLine(cfg) if sys.stdout.isatty() else None
         offset_ns = time.time_ns() - time.monotonic_ns()
         with _Signals() as signals:
@@ -311,6 +321,14 @@ def run_main(args: argparse.Namespace) -> int:
     _print_summary(out, summary)
     lost = record_report["records_lost"] if record_report else 0
     return 0 if lost == 0 else 1
+
+
+def _remove_if_empty(path: Path) -> None:
+    """A run that could not start leaves no empty run directory behind."""
+    try:
+        path.rmdir()
+    except OSError:
+        pass
 
 
 def _print_summary(out: Path, s: dict) -> None:

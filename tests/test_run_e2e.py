@@ -20,6 +20,7 @@ from athena_hil import config as C
 from athena_hil.kinematics import Kinematics
 from athena_hil.loop import TRAJECTORY
 from drivers.base import axis_scales
+from athena_hil.cli import main
 from tests.e2e_helpers import column, rows, run_sim, summary, write_config, write_scenario
 
 CFG = C.load_config()
@@ -309,3 +310,23 @@ def test_sigint_during_motion_stops_within_a_max_and_leaves_complete_files(tmp_p
     assert (out / "can.log").stat().st_size > 0
     events = rows(out / "events.csv")
     assert any(e["kind"] == "stop_requested" for e in events)
+
+
+def test_without_sim_a_missing_space_mouse_refuses_before_any_bus_traffic(tmp_path, capsys):
+    out = tmp_path / "run"
+    # No space mouse can be opened on a CI machine (no device; often no hidapi either).
+    assert main(["run", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "space mouse" in err and "Traceback" not in err
+    assert not out.exists()   # nothing was started, nothing left behind
+
+
+def test_without_sim_drives_that_do_not_answer_are_named(tmp_path, capsys):
+    """The configured bus (here a virtual one with nobody on it) has no drives: refused."""
+    cfg = write_config(tmp_path / "robot.yaml", lambda d: (
+        d["bus"].update(interface="virtual", channel=f"empty-{os.getpid()}"),
+        d["drives"].update(sdo_timeout_s=0.05)))
+    out = tmp_path / "run"
+    assert main(["run", "--config", str(cfg), "--input", "scenario", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "node 1 (q1)" in err and "no SDO answer" in err and "Traceback" not in err
