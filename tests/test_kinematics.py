@@ -410,10 +410,11 @@ def test_non_finite_input_is_refused(bad):
                  lambda: KIN.jacobian_dot(X0, [0.0, bad, 0.0]), lambda: KIN.fk([50.0, bad, 1.0])):
         with pytest.raises(NonFiniteInputError):
             call()
+    x0 = [float(c) for c in X0]   # plain floats, as the loop passes them
     with pytest.raises(NonFiniteInputError, match="v_mm_s"):
-        KIN.joint_state(*X0, 1.0, bad, 0.0, 0.0, 0.0, 0.0)
+        KIN.joint_state(*x0, 1.0, bad, 0.0, 0.0, 0.0, 0.0)
     with pytest.raises(NonFiniteInputError, match="a_mm_s2"):
-        KIN.joint_state(*X0, 0.0, 0.0, 0.0, 0.0, 0.0, bad)
+        KIN.joint_state(*x0, 0.0, 0.0, 0.0, 0.0, 0.0, bad)
 
 
 # --------------------------------------------------------------------------- FK
@@ -436,7 +437,7 @@ def test_fk_from_a_guess_and_on_arrays():
 @pytest.mark.parametrize("q,reason", [
     ((-150.0, 50.0, 1.0), "working mode"),        # q1 < q2 with s1 = +1
     ((150.0, -250.0, 1.0), "l3"),                 # |q1 - q2| / 2 = 200 > l3
-    ((48.988, -194.657, 2.9), ""),                # q3 far from any tip near X0
+    ((48.988, -194.657, 2.9), None),              # q3 far from any tip near X0
 ])
 def test_fk_without_a_solution_raises(q, reason):
     with pytest.raises(FKError, match=reason) as err:
