@@ -31,20 +31,63 @@ class ConfigError(ValueError):
 
 
 # --------------------------------------------------------------------------- readers
+def _line_column(text: str, index: int) -> str:
+    line = text.count("\n", 0, index) + 1
+    column = index - (text.rfind("\n", 0, index) + 1) + 1
+    return f"line {line}, column {column}"
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """SafeLoader that refuses a key given twice in one mapping (PyYAML keeps the last one
+    silently: a second ``det_stop`` would quietly replace the first)."""
+
+    def construct_mapping(self, node, deep=False):
+        seen = {}
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=True)
+            try:
+                first = seen.setdefault(key, key_node.start_mark)
+            except TypeError:
+                continue    # an unhashable key: the base class reports it
+            if first is not key_node.start_mark:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"key {key!r} given twice (first at line {first.line + 1}); expected each "
+                    "key once", key_node.start_mark)
+        return super().construct_mapping(node, deep=deep)
+
+
 def load_yaml_file(path: Path) -> Any:
-    """Read a YAML file; syntax errors become ConfigError with line and column."""
+    """Read a YAML file; syntax errors become a one-line ConfigError with line and column.
+
+    The file must be UTF-8 text and must not give a key twice in one mapping.
+    """
     try:
-        text = Path(path).read_text(encoding="utf-8")
+        data = Path(path).read_bytes()
     except FileNotFoundError:
         raise ConfigError(f"{path}: file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{path}: cannot read: {exc}") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from None
     try:
-        return yaml.safe_load(text)
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        where = _line_column(data[:exc.start].decode("utf-8", errors="replace"), exc.start)
+        raise ConfigError(f"{path}: not UTF-8 text: byte 0x{data[exc.start]:02x} at {where}; "
+                          "expected a UTF-8 encoded YAML file") from None
+    try:
+        return yaml.load(text, Loader=_UniqueKeyLoader)
+    except yaml.reader.ReaderError as exc:
+        raise ConfigError(f"{path}: YAML syntax error at {_line_column(text, exc.position)}: "
+                          f"unacceptable character #x{exc.character:04x} (control characters "
+                          "are not allowed), expected printable text") from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
-        problem = getattr(exc, "problem", None) or str(exc)
+        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        if "'\\t'" in problem:
+            problem += " (YAML indents with spaces, not tabs)"
+        context, cmark = getattr(exc, "context", None), getattr(exc, "context_mark", None)
+        if context and cmark is not None and cmark is not mark:
+            problem += f" ({context} started at line {cmark.line + 1}, column {cmark.column + 1})"
         raise ConfigError(f"{path}: YAML syntax error{where}: {problem}") from None
 
 
@@ -68,7 +111,7 @@ class Section:
 
     def error_for(self, key: str, found: Any, expected: str) -> ConfigError:
         return ConfigError(
-            f"{self.source}: key '{key}': found {_describe(found)}, expected {expected}"
+            f"{self.source}: key '{key}': found {describe_value(found)}, expected {expected}"
         )
 
     def error(self, name: str, found: Any, expected: str) -> ConfigError:
@@ -143,7 +186,8 @@ class Section:
             )
 
 
-def _describe(value: Any) -> str:
+def describe_value(value: Any) -> str:
+    """A found value as an error message shows it (type and value)."""
     if value is None:
         return "nothing (null)"
     if isinstance(value, bool):

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
-from .config import CONFIG_DIR, ConfigError, load_yaml_file
+from .config import CONFIG_DIR, ConfigError, describe_value, load_yaml_file
 
 SCENARIO_DIR = CONFIG_DIR / "scenarios"
 
@@ -86,20 +86,10 @@ def load_scenario(name_or_path: str) -> Scenario:
     return parse_scenario(data, source=str(path))
 
 
-def _describe(value: Any) -> str:
-    if value is None:
-        return "nothing (null)"
-    if isinstance(value, bool):
-        return f"boolean {value}"
-    if isinstance(value, str):
-        return f"string {value!r}"
-    return f"{type(value).__name__} {value!r}"
-
-
 def _number(source: str, key: str, value: Any) -> float:
     # bool is an int subclass in Python; "true" is not a deflection.
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ScenarioError(f"{source}: key '{key}': found {_describe(value)}, expected a number")
+        raise ScenarioError(f"{source}: key '{key}': found {describe_value(value)}, expected a number")
     x = float(value)
     if not math.isfinite(x):
         raise ScenarioError(
@@ -121,7 +111,7 @@ def _check_keys(source: str, where: str, data: Mapping, known: tuple[str, ...],
 def _parse_event(source: str, i: int, item: Any, duration_s: float) -> ScenarioEvent:
     where = f"events[{i}]"
     if not isinstance(item, Mapping):
-        raise ScenarioError(f"{source}: key '{where}': found {_describe(item)}, "
+        raise ScenarioError(f"{source}: key '{where}': found {describe_value(item)}, "
                             "expected a mapping {time_s: ..., deflection: [x, y, z]}")
     _check_keys(source, f"{where}.", item, _EVENT_KEYS, _EVENT_KEYS)
     t = _number(source, f"{where}.time_s", item["time_s"])
@@ -133,7 +123,7 @@ def _parse_event(source: str, i: int, item: Any, duration_s: float) -> ScenarioE
     raw = item["deflection"]
     if not isinstance(raw, (list, tuple)) or len(raw) not in (3, 4):
         found = (f"a list of {len(raw)} item(s) {list(raw)!r}" if isinstance(raw, (list, tuple))
-                 else _describe(raw))
+                 else describe_value(raw))
         raise ScenarioError(f"{source}: key '{where}.deflection': found {found}, "
                             "expected a list of 3 (x, y, z) or 4 (x, y, z, twist) numbers")
     values = [_number(source, f"{where}.deflection[{j}]", v) for j, v in enumerate(raw)]
@@ -149,14 +139,14 @@ def _parse_event(source: str, i: int, item: Any, duration_s: float) -> ScenarioE
 def parse_scenario(data: Any, source: str) -> Scenario:
     """Validate a parsed YAML document and build a :class:`Scenario`."""
     if not isinstance(data, Mapping):
-        raise ScenarioError(f"{source}: found {_describe(data)} at the top level, "
+        raise ScenarioError(f"{source}: found {describe_value(data)} at the top level, "
                             f"expected a mapping with keys {', '.join(_TOP_KEYS)}")
     _check_keys(source, "", data, _TOP_KEYS, _REQUIRED_TOP)
     texts = []
     for key in ("name", "description"):
         value = data[key]
         if not isinstance(value, str) or not value.strip():
-            raise ScenarioError(f"{source}: key '{key}': found {_describe(value)}, "
+            raise ScenarioError(f"{source}: key '{key}': found {describe_value(value)}, "
                                 "expected a non-empty string")
         texts.append(value)
     duration_s = _number(source, "duration_s", data["duration_s"])
@@ -167,13 +157,13 @@ def parse_scenario(data: Any, source: str) -> Scenario:
     if data.get("initial_tip_mm") is not None:
         raw_tip = data["initial_tip_mm"]
         if not isinstance(raw_tip, (list, tuple)) or len(raw_tip) != 3:
-            raise ScenarioError(f"{source}: key 'initial_tip_mm': found {_describe(raw_tip)}, "
+            raise ScenarioError(f"{source}: key 'initial_tip_mm': found {describe_value(raw_tip)}, "
                                 "expected a list of exactly 3 numbers (x, y, z in mm)")
         tip = tuple(_number(source, f"initial_tip_mm[{j}]", v) for j, v in enumerate(raw_tip))
 
     raw_events = data["events"]
     if not isinstance(raw_events, list):
-        raise ScenarioError(f"{source}: key 'events': found {_describe(raw_events)}, "
+        raise ScenarioError(f"{source}: key 'events': found {describe_value(raw_events)}, "
                             "expected a list of {time_s, deflection} events")
     events = tuple(_parse_event(source, i, item, duration_s) for i, item in enumerate(raw_events))
     for i in range(1, len(events)):
