@@ -51,8 +51,8 @@ class _UniqueKeyLoader(yaml.SafeLoader):
                 continue    # an unhashable key: the base class reports it
             if first is not key_node.start_mark:
                 raise yaml.constructor.ConstructorError(
-                    None, None, f"key {key!r} given twice (first at line {first.line + 1}); expected each "
-                    "key once", key_node.start_mark)
+                    None, None, f"key {key!r} given twice (first at line {first.line + 1}); "
+                    "expected each key once", key_node.start_mark)
         return super().construct_mapping(node, deep=deep)
 
 
@@ -182,7 +182,7 @@ class Section:
         if unknown:
             raise ConfigError(
                 f"{self.source}: unknown key '{self.path(unknown[0])}'"
-                f" (known keys here: {', '.join(sorted(self._used))})"
+                f", expected one of the known keys here: {', '.join(sorted(self._used))}"
             )
 
 
@@ -201,7 +201,7 @@ def describe_value(value: Any) -> str:
 
 def _as_number(sec: Section, name: str, value: Any, positive: bool, non_negative: bool) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise sec.error(name, value, "a number")
+        raise sec.error(name, value, "a number" + _text_number_hint(value))
     x = float(value)
     if not math.isfinite(x):
         raise sec.error(name, value, "a finite number (not NaN or inf)")
@@ -210,6 +210,16 @@ def _as_number(sec: Section, name: str, value: Any, positive: bool, non_negative
     if non_negative and x < 0:
         raise sec.error(name, value, "a number >= 0")
     return x
+
+
+def _text_number_hint(value: Any) -> str:
+    """For text that reads as a number: why YAML took it for text (quotes, or 1e-3 with no dot)."""
+    try:
+        float(value)
+    except (TypeError, ValueError):
+        return ""
+    return (" (YAML reads this as text: write it without quotes, and an exponent with a "
+            "dot, 1.0e-3 not 1e-3)")
 
 
 def integer_ratio(numerator: float, denominator: float) -> int | None:
@@ -400,8 +410,14 @@ def _timing_from(source: str, t_s: float, T_S: float, dt: float, key: str) -> Ti
 
 def _staircase(sec: Section, levels_key: str, a_key: str,
                breakpoints: tuple[float, ...]) -> Staircase:
-    levels = sec.numbers(levels_key, len(breakpoints), positive=True, increasing=True)
-    a_max = sec.numbers(a_key, len(breakpoints), positive=True)
+    n = len(breakpoints)
+    for key in (levels_key, a_key):
+        value = sec.raw(key)
+        if isinstance(value, (list, tuple)) and len(value) != n:
+            raise sec.error(key, value, f"a list of exactly {n} numbers, one per entry of "
+                                        f"command.breakpoints")
+    levels = sec.numbers(levels_key, n, positive=True, increasing=True)
+    a_max = sec.numbers(a_key, n, positive=True)
     return Staircase(breakpoints, levels, a_max)
 
 
@@ -495,6 +511,10 @@ def _parse_drives(root: Section) -> DrivesConfig:
 
 def parse_config(data: Any, source: str = "<config>") -> RobotConfig:
     """Validate a parsed YAML document and build a :class:`RobotConfig`."""
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{source}: found {describe_value(data)} at the top level, expected a "
+                          "mapping of sections (geometry, kinematics, timing, ...): is this a "
+                          "robot.yaml?")
     root = Section(source, "", data)
 
     g = root.section("geometry")

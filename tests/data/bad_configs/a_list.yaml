@@ -1,0 +1,3 @@
+# expect: top level | a mapping of sections
+- geometry
+- timing

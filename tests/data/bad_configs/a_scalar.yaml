@@ -1,0 +1,2 @@
+# expect: top level | a mapping of sections
+robot
