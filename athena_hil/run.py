@@ -21,7 +21,7 @@ from pathlib import Path
 
 from . import config as config_mod
 from .config import ConfigError, RobotConfig
-from .inputs import InputError, InputSource, make_input
+from .inputs import INPUT_KINDS, InputError, InputSource, make_input
 from .kinematics import FKError, Kinematics
 from .realtime import apply_realtime, restore_gc
 from .recorder import Recorder, RecorderError, prepare_run_dir
@@ -41,8 +41,10 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sim", action="store_true",
                    help="simulated drives on an in-process virtual CAN bus (no hardware)")
     p.add_argument("--config", default=str(config_mod.DEFAULT_CONFIG_PATH), help="robot.yaml")
-    p.add_argument("--input", choices=("spacemouse", "scenario", "replay"),
-                   help="input source (default: scenario with --sim, spacemouse without)")
+    p.add_argument("--input", choices=INPUT_KINDS,
+                   help="input source (default: scenario with --sim, spacemouse without); "
+                        "sim-spacemouse (with --sim): the scenario as the HID reports of a "
+                        "simulated space mouse, read through the real space-mouse path")
     p.add_argument("--scenario", metavar="NAME|FILE",
                    help="scripted input (a name under config/scenarios/, or a path); "
                         "default paper-table1")
@@ -56,7 +58,8 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="with --sim: the simulated drives start at this tip (mm)")
     p.add_argument("--fault", action="append", default=[], metavar="KIND@TIME[:NODE]",
                    help="with --sim: inject a simulator fault (repeatable); also "
-                        "overrun@TIME[=COUNT] (loop stalls, with or without --sim)")
+                        "overrun@TIME[=COUNT] (loop stalls, with or without --sim) and, with "
+                        "--input sim-spacemouse, hid_*@TIME[=PARAM] (space-mouse faults)")
     p.add_argument("--out", metavar="DIR", help="run directory (default runs/<timestamp>/)")
     p.add_argument("--fast", action="store_true",
                    help="stepped clock: run as fast as the CPU allows (same code, simulated time)")
@@ -71,17 +74,24 @@ def _duration_ticks(duration_s: float | None, cfg: RobotConfig) -> int | None:
 
 
 def _parse_faults(specs: list[str], cfg: RobotConfig, sim: bool):
-    """Split --fault strings into simulator faults and faults of the loop itself."""
+    """Split --fault strings into simulator faults, faults of the loop itself and faults
+    of the simulated space mouse."""
     from drivers.base import parse_fault
 
-    from .loop import LoopFault
-
-    drive_faults, loop_faults = [], []
+    drive_faults, loop_faults, hid_faults = [], [], []
     t_s = cfg.timing.setpoint_period_s
     for text in specs:
         kind = text.split("@", 1)[0]
         if kind in LOOP_FAULT_KINDS:
             loop_faults.append(_parse_loop_fault(text, cfg))
+            continue
+        if kind.startswith("hid_"):
+            from .hid_sim import parse_hid_fault
+
+            try:
+                hid_faults.append(parse_hid_fault(text, t_s))
+            except ValueError as exc:
+                raise RunError(f"--fault {text!r}: {exc}") from None
             continue
         if not sim:
             raise RunError(f"--fault {text!r}: simulator faults need --sim")
@@ -89,7 +99,7 @@ def _parse_faults(specs: list[str], cfg: RobotConfig, sim: bool):
             drive_faults.append(parse_fault(text, t_s))
         except ValueError as exc:
             raise RunError(f"--fault {text!r}: {exc}") from None
-    return drive_faults, loop_faults
+    return drive_faults, loop_faults, tuple(hid_faults)
 
 
 def _parse_loop_fault(text: str, cfg: RobotConfig):
@@ -110,11 +120,14 @@ def _parse_loop_fault(text: str, cfg: RobotConfig):
     return LoopFault("overrun", round(at_s / cfg.timing.setpoint_period_s), count=n)
 
 
-def _make_input(args, cfg: RobotConfig) -> InputSource:
+def _make_input(args, cfg: RobotConfig, hid_faults=()) -> InputSource:
     kind = args.input or ("replay" if args.replay else "scenario" if args.sim else "spacemouse")
+    if kind == "sim-spacemouse" and not args.sim:
+        raise RunError("--input sim-spacemouse needs --sim: a simulated hand drives only "
+                       "simulated drives")
     try:
         return make_input(kind, scenario=args.scenario, cfg=cfg,
-                          replay=Path(args.replay) if args.replay else None)
+                          replay=Path(args.replay) if args.replay else None, hid_faults=hid_faults)
     except (InputError, ScenarioError) as exc:
         raise RunError(str(exc)) from None
 
@@ -177,10 +190,22 @@ def _start_drives(args, cfg: RobotConfig, kin: Kinematics, scenario_tip, drive_f
         from drivers.simulator import start_simulated_system
 
         tip = args.sim_initial_tip or scenario_tip or cfg.initial_tip_mm
+        source = ("--sim-initial-tip" if args.sim_initial_tip else
+                  f"{args.scenario}: key 'initial_tip_mm'" if scenario_tip else
+                  f"{cfg.source}: key 'initial_tip_mm'")
         diag = kin.diagnose(tip)
         if not diag.reachable:
-            raise RunError(f"--sim-initial-tip {list(tip)} mm is unreachable: "
+            raise RunError(f"{source}: {list(tip)} mm is unreachable: "
                            f"{', '.join(diag.conditions) or 'on a boundary'}")
+        if scenario_tip and not args.sim_initial_tip:
+            # A scenario's start tip is checked before any drive starts (a scripting error);
+            # --sim-initial-tip stands for drives found elsewhere: the bumpless start refuses.
+            from .watchdog import Watchdog
+
+            problems = Watchdog(cfg, kin).check_pose(tip, 0.0)
+            if problems:
+                raise RunError(f"{source}: {list(tip)} mm is outside the limits: "
+                               f"{'; '.join(problems)}; expected a start tip inside them")
         q123 = kin.ik(tip)
         drives, handle = start_simulated_system(
             cfg, initial_q=(*map(float, q123), 0.0), faults=drive_faults,
@@ -233,11 +258,11 @@ def run_main(args: argparse.Namespace) -> int:
     if args.sim_initial_tip and not args.sim:
         raise RunError("--sim-initial-tip needs --sim")
     kin = Kinematics.from_config(cfg)
-    inputs = _make_input(args, cfg)
+    drive_faults, loop_faults, hid_faults = _parse_faults(args.fault, cfg, args.sim)
+    inputs = _make_input(args, cfg, hid_faults)
     scenario = getattr(inputs, "scenario", None)
     duration_s = args.duration if args.duration is not None else inputs.duration_s
     duration_ticks = _duration_ticks(duration_s, cfg)
-    drive_faults, loop_faults = _parse_faults(args.fault, cfg, args.sim)
     out = _out_dir(args)
     try:
         prepare_run_dir(out)
@@ -306,6 +331,9 @@ def run_main(args: argparse.Namespace) -> int:
         "records": record_report,
         "drive_counters": dict(drives.counters),
         "input": inputs.name,
+        # Deflection values outside [-1, 1] (clamped) and NaN/inf (zeroed), by the mapper.
+        "input_clamped": loop.mapper.clamped_count,
+        "input_non_finite": loop.mapper.nan_count,
         "mode": ("sim" if args.sim else "hardware") + (" stepped" if args.fast else " real-time"),
         "config": str(cfg.source),
         "rate_hz": cfg.timing.rate_hz,

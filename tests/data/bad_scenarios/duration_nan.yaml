@@ -1,0 +1,5 @@
+# expect: duration_s | finite number
+name: bad
+description: "a broken scenario"
+duration_s: .nan
+events: []

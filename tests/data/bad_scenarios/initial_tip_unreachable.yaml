@@ -1,0 +1,8 @@
+# expect: initial_tip_mm | unreachable
+# refused at: run start
+name: bad
+description: "a broken scenario"
+duration_s: 1.0
+initial_tip_mm: [1000.0, 0.0, 0.0]
+events:
+  - {time_s: 0.1, deflection: [0.3, 0, 0]}

@@ -1,0 +1,7 @@
+# expect: name | a non-empty string
+name: ""
+description: "x"
+duration_s: 1.0
+events:
+  - {time_s: 0.1, deflection: [0.3, 0.0, 0.0]}
+  - {time_s: 0.5, deflection: [0.0, 0.0, 0.0]}

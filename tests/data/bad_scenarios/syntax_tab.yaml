@@ -1,0 +1,6 @@
+# expect: line 6, column 1 | not tabs
+name: bad
+description: "a broken scenario"
+duration_s: 1.0
+events:
+	- {time_s: 0.1, deflection: [0.3, 0, 0]}

@@ -1,0 +1,7 @@
+# expect: events[1].hold | known keys here
+name: bad
+description: "a broken scenario"
+duration_s: 1.0
+events:
+  - {time_s: 0.1, deflection: [0.3, 0, 0]}
+  - {time_s: 0.2, deflection: [0, 0, 0], hold: 1}
