@@ -29,7 +29,7 @@ from .scenario import Scenario, ScenarioError, deflection_at_tick, event_tick, l
 Deflection = tuple[float, float, float, float]
 ZERO_DEFLECTION: Deflection = (0.0, 0.0, 0.0, 0.0)
 
-INPUT_KINDS = ("spacemouse", "scenario", "replay")
+INPUT_KINDS = ("spacemouse", "scenario", "replay", "sim-spacemouse")
 DEFAULT_SCENARIO = "paper-table1"
 REPLAY_FILE_NAME = "trajectory.csv"
 REPLAY_COLUMNS = ("tick", "input_sampled", "in_x", "in_y", "in_z", "in_twist")
@@ -452,31 +452,43 @@ class ReplayInput(_Opened, InputSource):
 # --------------------------------------------------------------------------- factory
 def make_input(kind: str, *, scenario: str | None = None, cfg: Any,
                replay: str | Path | None = None,
-               device_factory: Callable[[], Any] | None = None) -> InputSource:
-    """Build the input source ``kind`` ('spacemouse' | 'scenario' | 'replay') from the config.
+               device_factory: Callable[[], Any] | None = None,
+               hid_faults: tuple = ()) -> InputSource:
+    """Build the input source ``kind`` ('spacemouse' | 'scenario' | 'replay' | 'sim-spacemouse')
+    from the config.
 
     ``scenario`` is a name under ``config/scenarios/`` or a file path (default
     :data:`DEFAULT_SCENARIO`); ``replay`` is a run directory.  The period is
     ``cfg.timing.setpoint_period_s``; the space-mouse timeout is
     ``cfg.watchdog.input_timeout_s``.  The space mouse is opened by ``open()``,
-    not here.
+    not here.  'sim-spacemouse' plays the scenario as the HID reports of a simulated
+    device through the real space-mouse path (``athena_hil.hid_sim``), with ``hid_faults``.
     """
     if kind not in INPUT_KINDS:
         raise InputError(f"unknown input {kind!r}: expected one of {', '.join(INPUT_KINDS)}")
-    if scenario is not None and kind != "scenario":
+    if scenario is not None and kind not in ("scenario", "sim-spacemouse"):
         raise InputError(f"a scenario ({scenario!r}) was given with input {kind!r}: "
-                         "a scenario only drives --input scenario")
+                         "a scenario only drives --input scenario or sim-spacemouse")
     if replay is not None and kind != "replay":
         raise InputError(f"a replay run ({replay}) was given with input {kind!r}: "
                          "a recorded run only drives --input replay")
     period_s = cfg.timing.setpoint_period_s
     if kind == "spacemouse":
         return SpaceMouseInput(cfg.watchdog.input_timeout_s, device_factory)
-    if kind == "scenario":
+    if hid_faults and kind != "sim-spacemouse":
+        raise InputError(f"space-mouse faults were given with input {kind!r}: they act on "
+                         "the simulated device of --input sim-spacemouse")
+    if kind in ("scenario", "sim-spacemouse"):
         try:
-            return ScenarioInput(load_scenario(scenario or DEFAULT_SCENARIO), period_s)
+            script = load_scenario(scenario or DEFAULT_SCENARIO)
         except ScenarioError as exc:
             raise InputError(str(exc)) from None
+        if kind == "scenario":
+            return ScenarioInput(script, period_s)
+        from .hid_sim import SimulatedSpaceMouseInput   # lazily: needs pyspacemouse
+
+        return SimulatedSpaceMouseInput(script, period_s=period_s,
+                                        timeout_s=cfg.watchdog.input_timeout_s, faults=hid_faults)
     if replay is None:
         raise InputError(f"input 'replay' needs the directory of a recorded run "
                          f"(the one holding {REPLAY_FILE_NAME})")
