@@ -373,8 +373,17 @@ FAULT_KINDS = {
     "following_error": "the motor stalls; the following error grows past 0x6065 (EMCY 0x8611)",
     "sdo_refuse": "the drive aborts SDO writes during configure (param = object index, default all)",
     "position_limit": "the drive reports its position limit reached (EMCY 0x8612) and faults",
+    # Faults of the bus and its other participants (no node: the whole bus).
+    "send_error": "the master's CAN adapter refuses its next param frames (default 1) "
+                  "with CanOperationError (transmit queue full)",
+    "bus_off": "the master's CAN controller goes bus-off: one error frame (CAN_ERR_BUSOFF), "
+               "then every send fails and nothing is received",
+    "foreign_frames": "a node that is not ours (param = its node id, default 0x7F) sends a "
+                      "TPDO1, an EMCY and an SDO request every 50 SYNCs",
 }
-_DEFAULT_PARAMS = {"emcy": 0x2310, "tpdo_delay": 5}
+_DEFAULT_PARAMS = {"emcy": 0x2310, "tpdo_delay": 5, "send_error": 1, "foreign_frames": 0x7F}
+#: Kinds that act on the whole bus and take no node.
+BUS_FAULT_KINDS = ("bus_silence", "send_error", "bus_off", "foreign_frames")
 
 
 @dataclass(frozen=True)
@@ -393,8 +402,8 @@ class FaultSpec:
             raise ValueError(f"fault {self.kind}: at_tick {self.at_tick!r}, expected an integer >= 0")
         if self.node_id is not None and not (isinstance(self.node_id, int) and 1 <= self.node_id <= 127):
             raise ValueError(f"fault {self.kind}: node {self.node_id!r}, expected a node id in 1..127")
-        if self.kind == "bus_silence" and self.node_id is not None:
-            raise ValueError("fault bus_silence silences the whole bus; it takes no node")
+        if self.kind in BUS_FAULT_KINDS and self.node_id is not None:
+            raise ValueError(f"fault {self.kind} acts on the whole bus; it takes no node")
 
     @property
     def value(self) -> float | int | None:

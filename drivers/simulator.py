@@ -38,7 +38,8 @@ from canopen.sdo import SdoAbortedError
 
 from .base import (INT32_MAX, INT32_MIN, SW_FOLLOWING_ERROR, AxisScale, DriveMonitor, FaultSpec,
                    PowerState, axis_scales)
-from .cia402 import (COB_HEARTBEAT, COB_SYNC, EDS_PATH, MODE_CSP, CiA402Drives)
+from .cia402 import (CAN_ERR_BUSOFF, COB_EMCY, COB_HEARTBEAT, COB_SYNC, COB_TPDO1, EDS_PATH,
+                     MODE_CSP, CiA402Drives)
 
 EMCY_FOLLOWING_ERROR = DriveMonitor.EMCY_FOLLOWING_ERROR
 EMCY_POSITION_LIMIT = DriveMonitor.EMCY_POSITION_LIMIT
@@ -65,6 +66,60 @@ _RPDO_OBJECTS = (0x6040, 0x607A, 0x60B1)                  # what an RPDO may car
 _TPDO_OBJECTS = (0x6041, 0x6064, 0x606C, 0x603F, 0x6061)  # what a TPDO may carry here
 _RPDO_COMM = (0x1400, 0x1401)
 _TPDO_COMM = (0x1800, 0x1801)
+#: Faults of the master's own CAN adapter (applied through :class:`MasterBusFaults`).
+MASTER_BUS_FAULTS = ("send_error", "bus_off")
+FOREIGN_EVERY_SYNCS = 50
+
+
+class MasterBusFaults(can.BusABC):
+    """The master's CAN adapter with injected faults, because no real adapter exists here.
+
+    It wraps the master's virtual bus; the simulator applies a fault at its SYNC
+    like any other (:meth:`apply`).  ``send_error``: the next N ``send`` calls raise
+    ``can.CanOperationError``, as python-can's SocketCAN interface does when the
+    transmit queue is full (ENOBUFS).  ``bus_off``: one error frame whose id has
+    CAN_ERR_BUSOFF, as SocketCAN reports bus-off; from then on every send fails and
+    nothing is received (the controller is off the bus).  Only runs with such a
+    fault use the wrapper; every other run talks to the virtual bus directly.
+    """
+
+    def __init__(self, inner: can.BusABC):
+        super().__init__(channel=getattr(inner, "channel_info", "virtual"))
+        self.inner = inner
+        self.channel_info = f"{getattr(inner, 'channel_info', 'virtual')} (fault injection)"
+        self.refuse_sends = 0
+        self.bus_off = False
+        self._error_frame: can.Message | None = None
+
+    def apply(self, spec: FaultSpec) -> None:
+        if spec.kind == "send_error":
+            self.refuse_sends += max(1, int(spec.value))
+        elif spec.kind == "bus_off":
+            self.bus_off = True
+            self._error_frame = can.Message(arbitration_id=CAN_ERR_BUSOFF, is_error_frame=True,
+                                            is_extended_id=False, data=bytes(8))
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self.bus_off:
+            raise can.CanOperationError("Failed to transmit: [Errno 100] Network is down (bus-off)")
+        if self.refuse_sends:
+            self.refuse_sends -= 1
+            raise can.CanOperationError("Failed to transmit: [Errno 105] No buffer space available")
+        self.inner.send(msg, timeout)
+
+    def _recv_internal(self, timeout: float | None):
+        if self._error_frame is not None:
+            msg, self._error_frame = self._error_frame, None
+            return msg, False
+        if self.bus_off:
+            while self.inner.recv(0) is not None:
+                pass        # frames on the wire never reach a controller that is off the bus
+            return None, False
+        return self.inner.recv(timeout), False
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        self.inner.shutdown()
 
 
 class _SyncClockedNmt(NmtSlave):
@@ -370,9 +425,13 @@ class DriveSimulator:
 
     def __init__(self, cfg, bus: can.BusABC, *, faults: Iterable[FaultSpec] = (),
                  initial_q: Sequence[float] | None = None, eds_path: Path = EDS_PATH,
-                 tick_source: Callable[[], int] | None = None):
+                 tick_source: Callable[[], int] | None = None,
+                 master_bus: MasterBusFaults | None = None):
         self.cfg = cfg
         self.bus = bus
+        self.master_bus = master_bus      # the master's adapter, for send_error / bus_off
+        self.foreign_node: int | None = None
+        self._foreign_from = 0
         self.t_s = cfg.timing.setpoint_period_s
         self.tick_source = tick_source
         scales = axis_scales(cfg)
@@ -409,6 +468,13 @@ class DriveSimulator:
         if spec.node_id is not None and spec.node_id not in self._by_node:
             raise ValueError(f"fault {spec.kind}: node {spec.node_id} is not a simulated drive "
                              f"(nodes: {sorted(self._by_node)})")
+        if spec.kind in MASTER_BUS_FAULTS and self.master_bus is None:
+            raise ValueError(f"fault {spec.kind} acts on the master's CAN adapter: only with the "
+                             "in-process simulator of athena-hil run --sim")
+        if spec.kind == "foreign_frames" and not (
+                1 <= int(spec.value) <= 127 and int(spec.value) not in self._by_node):
+            raise ValueError(f"fault foreign_frames: node {spec.value!r}, expected a node id in "
+                             f"1..127 that is not a drive (drives: {sorted(self._by_node)})")
         if spec.kind == "sdo_refuse":
             for d in self.drives:
                 if spec.applies_to(d.node_id):
@@ -456,6 +522,10 @@ class DriveSimulator:
                 self.applied_faults.append((tick, spec))
                 if spec.kind == "bus_silence":
                     self.silent = True
+                elif spec.kind in MASTER_BUS_FAULTS:
+                    self.master_bus.apply(spec)
+                elif spec.kind == "foreign_frames":
+                    self.foreign_node, self._foreign_from = int(spec.value), self.sync_count
                 else:
                     for d in self.drives:
                         if spec.applies_to(d.node_id):
@@ -464,6 +534,11 @@ class DriveSimulator:
                 return
         for d in self.drives:
             d.on_sync(self.sync_count)
+        if self.foreign_node is not None and (self.sync_count - self._foreign_from) % FOREIGN_EVERY_SYNCS == 0:
+            n = self.foreign_node     # its TPDO1, an EMCY and an SDO request to it
+            self.send(COB_TPDO1 + n, b"\x37\x02\x00\x00\x00\x00")
+            self.send(COB_EMCY + n, b"\x10" * 8)
+            self.send(0x600 + n, b"\x40\x41\x60\x00\x00\x00\x00\x00")
 
     def service(self, tick: int) -> None:
         """Stepped mode: process every frame received so far, SYNCs stamped with ``tick``."""
@@ -605,7 +680,11 @@ def start_simulated_system(cfg, initial_q: Sequence[float] | None = None,
     log = CanLogger(channel, log_path) if log_path is not None else None   # first: sees everything
     sim_bus = can.Bus(interface="virtual", channel=channel)
     master_bus = can.Bus(interface="virtual", channel=channel)
-    sim = DriveSimulator(cfg, sim_bus, faults=faults, initial_q=initial_q)
+    faults = list(faults)
+    adapter = None
+    if any(f.kind in MASTER_BUS_FAULTS for f in faults):
+        master_bus = adapter = MasterBusFaults(master_bus)
+    sim = DriveSimulator(cfg, sim_bus, faults=faults, initial_q=initial_q, master_bus=adapter)
     drives = CiA402Drives(cfg, master_bus, peer=sim if stepped else None)
     if not stepped:
         sim.tick_source = lambda: drives.sync_tick
