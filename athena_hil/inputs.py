@@ -317,17 +317,21 @@ def read_replay_file(path: Path, period_s: float) -> ReplayRecord:
     """Read and check a run's ``trajectory.csv``; :class:`InputError` names file, line and problem."""
     path = Path(path)
     try:
-        handle = path.open(newline="", encoding="utf-8")
+        with path.open(newline="", encoding="utf-8") as handle:
+            lines = handle.read().splitlines(keepends=True)
     except FileNotFoundError:
         raise InputError(f"{path}: no such file; expected the {REPLAY_FILE_NAME} of a run "
                          "recorded with 'athena-hil run --out DIR'") from None
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{path}: not a CSV text file: {exc}") from None
     except OSError as exc:
-        raise InputError(f"{path}: cannot read: {exc}") from None
-    with handle:
-        try:
-            return _parse_replay(path, csv.reader(handle), period_s)
-        except (UnicodeDecodeError, csv.Error) as exc:
-            raise InputError(f"{path}: not a CSV text file: {exc}") from None
+        raise InputError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    if lines and not lines[-1].endswith("\n"):
+        lines.pop()     # the last line of a killed run may be cut short: replay up to it
+    try:
+        return _parse_replay(path, csv.reader(lines), period_s)
+    except csv.Error as exc:
+        raise InputError(f"{path}: not a CSV text file: {exc}") from None
 
 
 def _parse_replay(path: Path, reader: Any, period_s: float) -> ReplayRecord:

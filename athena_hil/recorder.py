@@ -158,8 +158,12 @@ def read_csv_rows(path: Path, required: Sequence[str]) -> tuple[list[str], list[
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise RecorderError(f"{path}: file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise RecorderError(f"{path}: cannot read: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise RecorderError(f"{path}: not a text file (binary or not UTF-8: byte "
+                            f"0x{exc.object[exc.start]:02x} at offset {exc.start}), expected a "
+                            "CSV record") from None
+    except OSError as exc:
+        raise RecorderError(f"{path}: cannot read: {exc.strerror or exc}") from None
     lines = text.splitlines()
     if not lines:
         raise RecorderError(f"{path}: empty file, expected a header row")
@@ -171,10 +175,14 @@ def read_csv_rows(path: Path, required: Sequence[str]) -> tuple[list[str], list[
     if missing:
         raise RecorderError(f"{path}: not a run record: missing column(s) {', '.join(missing)}")
     rows = []
-    for line_no, values in enumerate(reader, start=2):
-        if len(values) != len(header):
-            raise RecorderError(f"{path}: line {line_no}: {len(values)} values, expected {len(header)}")
-        rows.append(dict(zip(header, values)))
+    try:
+        for line_no, values in enumerate(reader, start=2):
+            if len(values) != len(header):
+                raise RecorderError(f"{path}: line {line_no}: {len(values)} values, "
+                                    f"expected {len(header)}")
+            rows.append(dict(zip(header, values)))
+    except csv.Error as exc:
+        raise RecorderError(f"{path}: not a CSV record: {exc}") from None
     return header, rows
 
 

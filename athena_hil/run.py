@@ -30,6 +30,10 @@ from .timebase import FixedRateScheduler, MonotonicClock, SteppedClock
 
 LOOP_FAULT_KINDS = ("overrun",)
 DEFAULT_RUNS_DIR = Path("runs")
+SUMMARY_FILE = "summary.json"
+# The run ended (robot stopped, drives disabled) but its record is incomplete: rows lost
+# (e.g. a full disk: the recorder's failure also stopped the robot) or no final summary.
+EXIT_RECORD_INCOMPLETE = 1
 
 
 class RunError(Exception):
@@ -298,6 +302,22 @@ def run_main(args: argparse.Namespace) -> int:
         inputs.set_start_time(start_ns * 1e-9)
         status = _StatusLine(cfg) if sys.stdout.isatty() else None
         offset_ns = time.time_ns() - time.monotonic_ns()
+        # What the tools need to read the records, on disk before the first cycle: a run
+        # killed outright (SIGKILL, power) keeps this one, marked "ended": false.
+        static = {
+            "ended": False, "start_tip_mm": list(tip0), "start_q": list(q_meas),
+            "input": inputs.name,
+            "mode": ("sim" if args.sim else "hardware") + (" stepped" if args.fast else " real-time"),
+            "config": str(cfg.source), "rate_hz": cfg.timing.rate_hz,
+            "setpoint_period_s": cfg.timing.setpoint_period_s,
+            "input_period_s": cfg.timing.input_period_s, "accel_time_s": cfg.timing.accel_time_s,
+            "faults": list(args.fault), "realtime_applied": applied,
+            "realtime_problems": problems, "monotonic_to_wall_offset_ns": offset_ns,
+        }
+        try:
+            write_summary(out, static)
+        except OSError as exc:
+            raise RunError(f"cannot write {out / SUMMARY_FILE}: {exc.strerror or exc}") from None
         with _Signals() as signals:
             loop = ControlLoop(cfg, kin, inputs, drives, recorder, scheduler,
                                start_tip_mm=tip0, start_q=q_meas, duration_ticks=duration_ticks,
@@ -345,10 +365,27 @@ def run_main(args: argparse.Namespace) -> int:
         "realtime_problems": problems,
         "monotonic_to_wall_offset_ns": offset_ns,
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    summary["ended"] = True
     _print_summary(out, summary)
+    try:
+        write_summary(out, summary)
+    except OSError as exc:   # e.g. the disk that filled up during the run
+        print(f"athena-hil run: error: cannot write {out / SUMMARY_FILE}: "
+              f"{exc.strerror or exc}; the one written at start remains", file=sys.stderr)
+        return EXIT_RECORD_INCOMPLETE
     lost = record_report["records_lost"] if record_report else 0
-    return 0 if lost == 0 else 1
+    return 0 if lost == 0 else EXIT_RECORD_INCOMPLETE
+
+
+def write_summary(out: Path, summary: dict) -> None:
+    """Replace ``out/summary.json`` atomically: a reader (or a kill) never sees half a file."""
+    tmp = out / (SUMMARY_FILE + ".tmp")
+    try:
+        tmp.write_text(json.dumps(summary, indent=2) + "\n")
+        os.replace(tmp, out / SUMMARY_FILE)
+    except OSError:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def _remove_if_empty(path: Path) -> None:

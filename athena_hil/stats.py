@@ -31,7 +31,10 @@ fewer than 1000 samples p999 is the max.  The median is the middle sample (the
 mean of the two middle ones for an even count).
 
 A record that is missing, truncated or not a run's raises
-:class:`RunRecordError` with one line naming the file and the problem.
+:class:`RunRecordError` with one line naming the file and the problem.  A run
+killed outright keeps the summary written at its start (``"ended": false``) and
+its CSV files up to the last whole line: it is analysed, with a warning, over
+the cycles on record.
 """
 
 from __future__ import annotations
@@ -179,14 +182,17 @@ def load_summary(path: Path) -> dict:
         raise RunRecordError(f"{path}: not JSON: {exc.msg} at line {exc.lineno}") from None
     if not isinstance(summary, dict):
         raise RunRecordError(f"{path}: not a run summary: expected a JSON object")
+    # A run writes a summary with "ended": false before its first cycle and replaces it
+    # when it ends; a killed run keeps the first one, without the counts of the end.
+    ended = summary.get("ended", True) is not False
     out = {
+        "ended": ended,
         "rate_hz": _number(summary, "rate_hz", path, positive=True),
         "setpoint_period_s": _number(summary, "setpoint_period_s", path, positive=True),
         "input_period_s": _number(summary, "input_period_s", path, positive=True),
-        "cycles": _number(summary, "cycles", path, integer=True),
-        "overruns": _number(summary, "overruns", path, integer=True),
-        "skipped_deadlines": _number(summary, "skipped_deadlines", path, integer=True),
     }
+    for key in ("cycles", "overruns", "skipped_deadlines"):
+        out[key] = _number(summary, key, path, integer=True) if ended else None
     mode = summary.get("mode")
     if not isinstance(mode, str) or not mode.endswith((" real-time", " stepped")):
         raise RunRecordError(f"{path}: mode = {mode!r}, expected e.g. 'sim real-time', "
@@ -368,10 +374,14 @@ def analyse_run(run_dir: Path) -> TimingReport:
     timing_path = run_dir / TIMING_FILE
     t = load_timing(timing_path, period_ns)
     n = len(t.tick)
-    if n != summary["cycles"]:
+    warnings = []
+    if not summary["ended"]:
+        warnings.append(f"{run_dir / SUMMARY_FILE} is the one written at start (\"ended\": "
+                        f"false): the run did not end (killed?); the {n} cycles on record are "
+                        "analysed")
+    elif n != summary["cycles"]:
         raise RunRecordError(f"{timing_path}: {n} rows, but {SUMMARY_FILE} counts "
                              f"{summary['cycles']} cycles (a truncated or foreign record)")
-    warnings = []
 
     wake = [w - d for w, d in zip(t.wake_ns, t.deadline_ns)]
     compute = [s - w for s, w in zip(t.sent_ns, t.wake_ns)]
@@ -383,14 +393,15 @@ def analyse_run(run_dir: Path) -> TimingReport:
         else:
             pairs_excluded += 1
             skipped += steps - 1
-    if skipped != summary["skipped_deadlines"]:
+    if summary["ended"] and skipped != summary["skipped_deadlines"]:
         warnings.append(f"{timing_path} shows {skipped} skipped deadlines, {SUMMARY_FILE} "
                         f"counts {summary['skipped_deadlines']}")
 
     changes = _new_changes(t)
     scalars = {
         "mode": summary["mode"], "rate_hz": summary["rate_hz"], "cycles": n,
-        "overruns": summary["overruns"], "skipped_deadlines": skipped,
+        "overruns": summary["overruns"] if summary["ended"] else None,
+        "skipped_deadlines": skipped,
         "nominal_period_us": period_ns / 1e3,
         "period_pairs_excluded": pairs_excluded,
     }
@@ -454,7 +465,8 @@ def format_table(report: TimingReport) -> str:
     lines = [
         f"run {report.run_dir}: {s['mode']}, {s['rate_hz']:g} Hz "
         f"(nominal period {s['nominal_period_us']:.3f} us)",
-        f"cycles {s['cycles']}  overruns {s['overruns']}  skipped deadlines "
+        f"cycles {s['cycles']}  overruns "
+        f"{'unknown (the run did not end)' if s['overruns'] is None else s['overruns']}  skipped deadlines "
         f"{s['skipped_deadlines']}",
         f"{'record':<18} {'unit':<4} {'count':>7} " + " ".join(f"{k:>10}" for k in STAT_KEYS),
     ]

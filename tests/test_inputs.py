@@ -411,12 +411,14 @@ def test_empty_missing_and_binary_replay_files(tmp_path):
         ReplayInput(tmp_path, 0.01)
 
 
-def test_truncated_last_line_of_a_killed_run_is_refused(tmp_path):
+def test_truncated_last_line_of_a_killed_run_is_dropped(tmp_path):
+    """Issue 7: a SIGKILLed run is readable up to its last whole row (the recorder
+    writes whole lines, so only a line without its newline can be cut short)."""
     run = _write_run(tmp_path, [GOOD])
     with (run / "trajectory.csv").open("a") as f:
-        f.write("0.01,0,1,0,0.1,0")            # no newline: the writer died mid-row
-    with pytest.raises(InputError, match=r"line 3: 6 field\(s\).*truncated"):
-        ReplayInput(run, 0.01)
+        f.write("0.01,0,1,0,0.9,0")            # no newline: the writer died mid-row
+    rec = ReplayInput(run, 0.01).record
+    assert rec.ticks == (0,) and rec.last_tick == 0 and rec.deflections == ((0.1, 0.0, 0.0, 0.0),)
 
 
 # --------------------------------------------------------------------------- make_input
