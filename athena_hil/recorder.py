@@ -200,9 +200,15 @@ def _writer_main(spec_json: str, read_fd: int) -> int:
     written = []
     status = sys.stdout
 
+    def report(line: str) -> None:
+        try:
+            status.write(line + "\n")
+            status.flush()
+        except OSError:
+            pass    # the loop is gone (killed): the files are what counts
+
     def fail(message: str) -> None:
-        status.write(f"error {message}\n")
-        status.flush()
+        report(f"error {message}")
 
     try:
         for filename, columns in spec["streams"]:
@@ -252,8 +258,7 @@ def _writer_main(spec_json: str, read_fd: int) -> int:
             f.close()
         except OSError:
             pass
-    status.write("written " + json.dumps(written) + "\n")
-    status.flush()
+    report("written " + json.dumps(written))
     return 0 if ok else 1
 
 
