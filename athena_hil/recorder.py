@@ -23,12 +23,15 @@ import pickle
 import struct
 import subprocess
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
 _LENGTH = struct.Struct("<I")
 _MAX_FRAME = 1 << 20
+# The writer reads the pipe this often; it holds 64 KiB (> 100 cycles of rows at 1 kHz).
+_POLL_S = 0.002
 
 
 class RecorderError(RuntimeError):
@@ -110,15 +113,19 @@ class Recorder:
 
     def _read_status(self) -> None:
         try:
-            chunk = self._proc.stdout.read()
-        except (BlockingIOError, ValueError):
+            chunk = os.read(self._proc.stdout.fileno(), 1 << 12)
+        except BlockingIOError:
             chunk = None
+        except (OSError, ValueError):
+            chunk = b""
         if chunk:
             self._status += chunk
             for line in self._status.split(b"\n"):
                 if line.startswith(b"error "):
                     self._error = line[6:].decode(errors="replace")
-        if self._error is None and self._proc.poll() is not None:
+        # None: nothing to read, the writer is alive; b"": end of file, it has exited
+        # (only then is waitpid worth its system call).
+        if self._error is None and chunk == b"" and self._proc.poll() is not None:
             self._error = f"recorder writer process exited early (code {self._proc.returncode})"
 
     def close(self, timeout_s: float = 30.0) -> dict:
@@ -221,11 +228,17 @@ def _writer_main(spec_json: str, read_fd: int) -> int:
         fail(f"cannot create {exc.filename}: {exc.strerror}")
         return 1
 
-    source = os.fdopen(read_fd, "rb", buffering=0)
+    os.set_blocking(read_fd, False)
     buffer = bytearray()
     ok = True
     while True:
-        chunk = source.read(1 << 16)
+        try:
+            chunk = os.read(read_fd, 1 << 16)
+        except BlockingIOError:
+            # Poll instead of blocking: a reader asleep on the pipe makes every loop
+            # write pay for waking it (a cross-CPU wake-up, ~15 us in a VM).
+            time.sleep(_POLL_S)
+            continue
         if chunk:
             buffer += chunk
         lines_by_file: dict[int, list[str]] = {}
