@@ -1,0 +1,461 @@
+#!/usr/bin/env python3
+"""The cost of one control cycle, per stage, over >= 10 000 cycles of the real loop.
+
+    python3 tools/bench_cycle.py [--json] [--cycles 10000] [--config config/robot.yaml]
+
+What runs: the real :class:`athena_hil.loop.ControlLoop` with its real stages
+(scenario input, command mapping, watchdog, smoother, kinematics, CiA 402
+master, recorder writer process) on a stepped clock, so no cycle sleeps.  Each
+stage method is wrapped, on its instance, by a timer (``time.perf_counter_ns``);
+a stage called from inside another (the watchdog's own IKM calls) counts for
+the outer one.  Per cycle:
+
+- ``input_us``: ``inputs.sample`` + ``CommandMapper.map`` (every u-th tick);
+- ``poll_us``: ``drives.poll_events`` (the receive queue and the drive monitor);
+- ``watchdog_us``: ``Watchdog.scale_targets`` + ``Watchdog.check_joints``;
+- ``smoothing_us``: ``Smoother.set_targets`` + ``Smoother.step``;
+- ``kinematics_us``: the loop's ``Kinematics.joint_state`` (IK + A + Adot);
+- ``encode_us``: ``CiA402Drives.write`` (limits, counts, int32 checks, PDO
+  packing, the drive monitor) with a bus whose ``send`` is a no-op -- the one
+  stand-in, so no bus I/O is timed;
+- ``record_us``: ``Recorder.record`` (pickle + non-blocking pipe write);
+- ``total_us``: wake-up to the next sleep, from a second run of the same
+  sequence WITHOUT the stage timers (their own cost, ~0.1 us per call, is not in
+  it); ``total_instrumented_us`` is the same with them.
+
+Each with ``median`` and ``p99`` (and the rest of :func:`athena_hil.stats.summarise`).
+It is run once more with a real python-can ``virtual`` bus: the master sends on
+it and the in-process drive simulator answers every SYNC on its own bus (the
+stepped mode of ``run --sim --fast``); the simulator's own processing is
+excluded from every figure, so ``encode_us`` there is the master's write
+including the virtual bus's send (python-can copies the frame for the one
+receiver) and ``poll_us`` includes decoding the feedback TPDOs.
+
+Two command sequences: ``table1`` (the seed's Table 1 scenario repeated, every
+other repetition mirrored so the tip stays in the workspace) and ``boundary``
+(pushing into the corner where the IKM boundary E3, q3_max, l_ins_max and
+det(A) meet, sliding along it, backing off: the watchdog's slow path, its IKM
+rest-point checks and gradient refreshes).  Two configurations: the one given
+(default the seed's 100 Hz) and the same at 1 kHz (``--rate-hz 1000``).
+
+Beside it: the smoother alone on the same target sequence (the targets the
+watchdog fed it, per tick) against Ruckig's 3-DoF velocity-interface update
+(``ruckig.InputParameter(3)``, ``control_interface = Velocity``, the same
+a_max, and the smoother's stretched-transition jerk cap
+STRETCH_JERK_FACTOR * a_max / dt as max_jerk): per tick, all ticks and replan
+ticks (a target changed) separately.  Ruckig is the optional ``bench`` extra
+(``pip install -e '.[bench]'``); without it that part is left out.
+
+Targets (issue 6): total compute p99 <= 100 us in every case; smoothing within
+3x of Ruckig, compared on the per-tick MEAN over all ticks and on replan ticks
+(p99 ratios are printed too).  Figures depend on the machine and its load.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import can
+
+from athena_hil.config import DEFAULT_CONFIG_PATH, RobotConfig, load_config
+from athena_hil.inputs import ScenarioInput
+from athena_hil.kinematics import Kinematics
+from athena_hil.loop import STREAMS, ControlLoop
+from athena_hil.recorder import Recorder
+from athena_hil.scenario import Scenario, ScenarioEvent, load_scenario
+from athena_hil.smoothing import STRETCH_JERK_FACTOR, Smoother
+from athena_hil.stats import summarise
+from athena_hil.timebase import FixedRateScheduler, SteppedClock
+from drivers.cia402 import CiA402Drives
+from drivers.simulator import start_simulated_system
+
+STAGES = ("input_us", "poll_us", "watchdog_us", "smoothing_us", "kinematics_us", "encode_us",
+          "record_us")
+TOTAL_P99_TARGET_US = 100.0
+RUCKIG_RATIO_TARGET = 3.0
+_clock = time.perf_counter_ns
+
+# The corner sequence: toward +y -z (E3, q3_max, l_ins_max, det(A) within a few mm), a
+# little +x, then rest, back, rest; every BOUNDARY_PERIOD_S.
+BOUNDARY_PERIOD_S = 8.0
+BOUNDARY_EVENTS = ((0.1, (0.3, 0.8, -0.8, 0.0)), (4.0, (0.0, 0.0, 0.0, 0.0)),
+                   (4.5, (-0.3, -0.8, 0.8, 0.0)), (6.5, (0.0, 0.0, 0.0, 0.0)))
+
+
+class NullBus(can.BusABC):
+    """The one stand-in: a CAN bus whose ``send`` does nothing and that never receives."""
+
+    def __init__(self):
+        super().__init__(channel="null")
+
+    def send(self, msg, timeout=None) -> None:
+        pass
+
+    def _recv_internal(self, timeout):
+        return None, False
+
+
+# --------------------------------------------------------------------------- command sequences
+def table1_sequence(cycles: int, t_s: float) -> Scenario:
+    """The seed's Table 1 repeated every duration_s, mirrored on odd repetitions."""
+    base = load_scenario("paper-table1")
+    duration = cycles * t_s
+    events, r = [], 0
+    while r * base.duration_s < duration:
+        sign = -1.0 if r % 2 else 1.0
+        for e in base.events:
+            t = r * base.duration_s + e.time_s
+            if t <= duration:
+                events.append(ScenarioEvent(t, tuple(sign * d + 0.0 for d in e.deflection)))
+        r += 1
+    return Scenario("bench-table1", "Table 1 repeated, odd repetitions mirrored", duration,
+                    base.initial_tip_mm, tuple(events), "tools/bench_cycle.py")
+
+
+def boundary_sequence(cycles: int, t_s: float, tip) -> Scenario:
+    """Into the E3/q3_max/l_ins_max corner and back, every BOUNDARY_PERIOD_S."""
+    duration = cycles * t_s
+    events, r = [], 0
+    while r * BOUNDARY_PERIOD_S < duration:
+        for t_rel, d in BOUNDARY_EVENTS:
+            t = r * BOUNDARY_PERIOD_S + t_rel
+            if t <= duration:
+                events.append(ScenarioEvent(t, d))
+        r += 1
+    return Scenario("bench-boundary", "into a boundary corner and back", duration, tuple(tip),
+                    tuple(events), "tools/bench_cycle.py")
+
+
+# --------------------------------------------------------------------------- instrumentation
+class Probe:
+    """Per-cycle stage sums; the clock's sleep closes a cycle."""
+
+    def __init__(self, staged: bool):
+        self.staged = staged
+        self.acc = dict.fromkeys(STAGES, 0)
+        self.per_cycle = {name: [] for name in STAGES}
+        self.total: list[int] = []
+        self.excluded_ns = 0          # simulator time inside the cycle (not ours)
+        self.active = False
+        self.targets: list[tuple] = []
+        self.replans: list[bool] = []
+
+    def timed(self, name: str, fn):
+        if not self.staged:
+            return fn
+
+        def wrapper(*args, **kwargs):
+            if self.active:                  # nested: counts for the outer stage
+                return fn(*args, **kwargs)
+            self.active = True
+            ex0 = self.excluded_ns
+            t0 = _clock()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.acc[name] += _clock() - t0 - (self.excluded_ns - ex0)
+                self.active = False
+        return wrapper
+
+    def excluded(self, fn):
+        def wrapper(*args, **kwargs):
+            t0 = _clock()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.excluded_ns += _clock() - t0
+        return wrapper
+
+    def close_cycle(self, cycle_ns: int) -> None:
+        self.total.append(cycle_ns)
+        if self.staged:
+            for name in STAGES:
+                self.per_cycle[name].append(self.acc[name])
+                self.acc[name] = 0
+
+
+class BenchClock(SteppedClock):
+    """A stepped clock that also measures each cycle on perf_counter_ns (minus excluded time)."""
+
+    def __init__(self, probe: Probe):
+        super().__init__(0)
+        self.probe = probe
+        self._wake = None
+        self._ex = 0
+
+    def sleep_until(self, deadline_ns: int, spin_margin_ns: int) -> int:
+        t = _clock()
+        if self._wake is not None:
+            self.probe.close_cycle(t - self._wake - (self.probe.excluded_ns - self._ex))
+        out = super().sleep_until(deadline_ns, spin_margin_ns)
+        self._ex = self.probe.excluded_ns
+        self._wake = _clock()
+        return out
+
+
+def run_sequence(cfg: RobotConfig, scenario: Scenario, *, staged: bool, bus: str,
+                 work_dir: Path) -> Probe:
+    """One loop run of ``scenario``; returns the probe with per-cycle figures."""
+    kin = Kinematics.from_config(cfg)
+    tip = scenario.initial_tip_mm or cfg.initial_tip_mm
+    q0 = (*map(float, kin.ik(tip)), 0.0)
+    probe = Probe(staged)
+    handle = None
+    if bus == "null":
+        drives = CiA402Drives(cfg, NullBus())       # never enabled: the monitor stays quiet
+    else:
+        drives, handle = start_simulated_system(cfg, initial_q=q0, stepped=True)
+        drives.configure()
+        drives.enable(0)
+        sim = handle.simulator
+        sim.service = probe.excluded(sim.service)    # the drives' work is not the master's
+    run_dir = Path(tempfile.mkdtemp(prefix="run-", dir=work_dir))
+    recorder = Recorder(run_dir, STREAMS)
+    inputs = ScenarioInput(scenario, cfg.timing.setpoint_period_s)
+    inputs.open(0.0)
+    clock = BenchClock(probe)
+    period_ns = round(cfg.timing.setpoint_period_s * 1e9)
+    scheduler = FixedRateScheduler(clock, period_ns, 0, period_ns)
+    inputs.set_start_time(period_ns * 1e-9)
+    loop = ControlLoop(cfg, kin, inputs, drives, recorder, scheduler, start_tip_mm=tip,
+                       start_q=q0, duration_ticks=round(scenario.duration_s / cfg.timing.setpoint_period_s))
+    t = probe.timed
+    inputs.sample = t("input_us", inputs.sample)
+    loop.mapper.map = t("input_us", loop.mapper.map)
+    drives.poll_events = t("poll_us", drives.poll_events)
+    loop.watchdog.scale_targets = t("watchdog_us", loop.watchdog.scale_targets)
+    loop.watchdog.check_joints = t("watchdog_us", loop.watchdog.check_joints)
+    timed_set = t("smoothing_us", loop.smoother.set_targets)
+    if staged:
+        def capture(targets, _set=timed_set):
+            probe.targets.append(tuple(targets))
+            _set(targets)
+        loop.smoother.set_targets = capture
+    loop.smoother.step = t("smoothing_us", loop.smoother.step)
+    loop.kin = _LoopKinematics(kin, t("kinematics_us", kin.joint_state))
+    drives.write = t("encode_us", drives.write)
+    recorder.record = t("record_us", recorder.record)
+    freeze = cfg.loop.realtime.enabled and cfg.loop.realtime.freeze_gc
+    if freeze:                       # as athena-hil run does with loop.realtime
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+    try:
+        loop.run()
+    finally:
+        if freeze:
+            gc.enable()
+            gc.unfreeze()
+        recorder.close()
+        if handle is not None:
+            handle.close()
+        else:
+            drives.bus.shutdown()
+    return probe
+
+
+class _LoopKinematics:
+    """The loop's view of the kinematics: its own joint_state call is timed; the watchdog
+    keeps the untimed instance (its IKM calls are watchdog time)."""
+
+    def __init__(self, kin: Kinematics, timed_joint_state):
+        self._kin = kin
+        self.joint_state = timed_joint_state
+
+    def __getattr__(self, name):
+        return getattr(self._kin, name)
+
+
+# --------------------------------------------------------------------------- Ruckig beside it
+def smoother_vs_ruckig(cfg: RobotConfig, targets: list[tuple], tip) -> dict | None:
+    """The smoother and Ruckig on the same per-tick target sequence (x, y, z)."""
+    try:
+        import ruckig
+    except ImportError:
+        return None
+    t = cfg.timing
+    otg = ruckig.Ruckig(3, t.setpoint_period_s)
+    inp, out = ruckig.InputParameter(3), ruckig.OutputParameter(3)
+    inp.control_interface = ruckig.ControlInterface.Velocity
+    inp.current_position = list(tip)
+    inp.current_velocity = [0.0] * 3
+    inp.current_acceleration = [0.0] * 3
+    inp.target_velocity = [0.0] * 3
+    inp.target_acceleration = [0.0] * 3
+    a_low = min(cfg.command.staircase.a_max)
+    a_now = [a_low] * 3
+
+    def limits(tg):
+        # Ruckig needs a_max > 0: a rest target keeps the level it leaves, as the smoother does.
+        for i in range(3):
+            if tg[i][1] > 0.0:
+                a_now[i] = tg[i][1]
+        inp.max_velocity = [cfg.command.staircase.levels[-1] * 2.0] * 3
+        inp.max_acceleration = list(a_now)
+        inp.max_jerk = [STRETCH_JERK_FACTOR * a / t.accel_time_s for a in a_now]
+
+    limits(targets[0])
+    s_ns, r_ns, replan = [], [], []
+    for _ in range(3):            # warm-up passes, then the timed one
+        s_ns.clear(), r_ns.clear(), replan.clear()
+        sm = Smoother(t, tuple(tip), q4_channel=cfg.command.twist_enabled)
+        prev = None
+        gc.disable()
+        try:
+            for tg in targets:
+                changed = tuple(v for v, _ in tg[:3]) != prev
+                prev = tuple(v for v, _ in tg[:3])
+                replan.append(changed)
+                t0 = _clock()
+                sm.set_targets(tg)
+                sm.step()
+                t1 = _clock()
+                if changed:
+                    limits(tg)
+                    t2 = _clock()
+                    inp.target_velocity = [v for v, _ in tg[:3]]
+                else:
+                    t2 = _clock()
+                otg.update(inp, out)
+                out.pass_to_input(inp)
+                t3 = _clock()
+                s_ns.append(t1 - t0)
+                r_ns.append(t3 - t2)
+        finally:
+            gc.enable()
+    rep_s = [v for v, c in zip(s_ns, replan) if c]
+    rep_r = [v for v, c in zip(r_ns, replan) if c]
+    res = {"ticks": len(s_ns), "replan_ticks": len(rep_s),
+           "smoothing_us": summarise(s_ns, 1e3), "ruckig_us": summarise(r_ns, 1e3),
+           "smoothing_replan_us": summarise(rep_s, 1e3), "ruckig_replan_us": summarise(rep_r, 1e3)}
+    res["ratio"] = {
+        "mean_all_ticks": res["smoothing_us"]["mean"] / res["ruckig_us"]["mean"],
+        "p99_all_ticks": res["smoothing_us"]["p99"] / res["ruckig_us"]["p99"],
+        "mean_replan_ticks": (res["smoothing_replan_us"]["mean"] / res["ruckig_replan_us"]["mean"]
+                              if rep_s else None),
+        "p99_replan_ticks": (res["smoothing_replan_us"]["p99"] / res["ruckig_replan_us"]["p99"]
+                             if rep_s else None),
+    }
+    return res
+
+
+# --------------------------------------------------------------------------- the bench
+def _stage_stats(probe: Probe) -> dict:
+    return {name: summarise(probe.per_cycle[name], 1e3) for name in STAGES}
+
+
+def bench_config(label: str, cfg: RobotConfig, cycles: int, work_dir: Path) -> dict:
+    t = cfg.timing
+    tip0 = cfg.initial_tip_mm
+    sequences = {"table1": table1_sequence(cycles, t.setpoint_period_s),
+                 "boundary": boundary_sequence(cycles, t.setpoint_period_s, tip0)}
+    out = {"rate_hz": t.rate_hz, "setpoint_period_s": t.setpoint_period_s,
+           "input_period_s": t.input_period_s, "accel_time_s": t.accel_time_s,
+           "gc_frozen": cfg.loop.realtime.enabled and cfg.loop.realtime.freeze_gc,
+           "sequences": {}}
+    for name, sc in sequences.items():
+        entry = {}
+        for bus in ("null", "virtual"):
+            staged = run_sequence(cfg, sc, staged=True, bus=bus, work_dir=work_dir)
+            plain = run_sequence(cfg, sc, staged=False, bus=bus, work_dir=work_dir)
+            figures = _stage_stats(staged)
+            figures["total_us"] = summarise(plain.total, 1e3)
+            figures["total_instrumented_us"] = summarise(staged.total, 1e3)
+            entry[f"{bus}_bus"] = figures
+            if bus == "null":
+                entry["ruckig"] = smoother_vs_ruckig(cfg, staged.targets, sc.initial_tip_mm or tip0)
+        out["sequences"][name] = entry
+    return out
+
+
+def run_bench(config_path: str, cycles: int) -> dict:
+    base = load_config(config_path)
+    configs = {f"seed {base.timing.rate_hz:g} Hz": base, "1 kHz (--rate-hz 1000)": base.with_rate(1000.0)}
+    report = {"command": "python3 tools/bench_cycle.py " + " ".join(sys.argv[1:]),
+              "config": str(base.source), "cycles_per_run": cycles,
+              "machine": {"python": platform.python_version(), "cpus": os.cpu_count(),
+                          "loadavg_at_start": list(os.getloadavg()), "platform": platform.platform()},
+              "encode_stand_in": "drivers: a can.BusABC whose send is a no-op (NullBus)",
+              "virtual_bus": "python-can virtual bus; the stepped drive simulator answers on its "
+                             "own bus, its processing excluded from the figures",
+              "configs": {}}
+    with tempfile.TemporaryDirectory(prefix="bench-cycle-") as tmp:
+        for label, cfg in configs.items():
+            report["configs"][label] = bench_config(label, cfg, cycles, Path(tmp))
+    worst_p99 = max(seq[f"{bus}_bus"]["total_us"]["p99"]
+                    for c in report["configs"].values() for seq in c["sequences"].values()
+                    for bus in ("null",))
+    ratios = [seq["ruckig"]["ratio"] for c in report["configs"].values()
+              for seq in c["sequences"].values() if seq["ruckig"] is not None]
+    report["targets"] = {
+        "total_p99_us_worst_null_bus": worst_p99,
+        "total_p99_le_100_us": worst_p99 <= TOTAL_P99_TARGET_US,
+        "smoothing_over_ruckig_mean_worst": max((r["mean_all_ticks"] for r in ratios), default=None),
+        "smoothing_over_ruckig_replan_mean_worst": max(
+            (r["mean_replan_ticks"] for r in ratios if r["mean_replan_ticks"] is not None), default=None),
+        "smoothing_within_3x_ruckig": (all(r["mean_all_ticks"] <= RUCKIG_RATIO_TARGET and (
+            r["mean_replan_ticks"] is None or r["mean_replan_ticks"] <= RUCKIG_RATIO_TARGET)
+            for r in ratios) if ratios else None),
+        "ratio_statistic": "per-tick mean over all ticks, and over replan ticks",
+    }
+    return report
+
+
+def format_report(report: dict) -> str:
+    lines = [f"bench_cycle: {report['cycles_per_run']} cycles per run, config {report['config']}, "
+             f"load average at start {report['machine']['loadavg_at_start'][0]:.2f}"]
+    cols = STAGES + ("total_us", "total_instrumented_us")
+    for label, c in report["configs"].items():
+        for seq_name, seq in c["sequences"].items():
+            for bus in ("null_bus", "virtual_bus"):
+                lines.append(f"\n{label}, {seq_name}, {bus.replace('_', ' ')}   median / p99 us")
+                for col in cols:
+                    s = seq[bus][col]
+                    lines.append(f"  {col:<24} {s['median']:8.2f} {s['p99']:8.2f}   (max {s['max']:.1f})")
+            r = seq["ruckig"]
+            if r is not None:
+                lines.append(f"  smoother alone vs Ruckig 3-DoF velocity update, {r['ticks']} ticks "
+                             f"({r['replan_ticks']} replan):")
+                for key, lab in (("", "all ticks"), ("_replan", "replan ticks")):
+                    s, k = r[f"smoothing{key}_us"], r[f"ruckig{key}_us"]
+                    if s["count"]:
+                        lines.append(f"    {lab:<13} smoother mean {s['mean']:6.2f} median {s['median']:6.2f} "
+                                     f"p99 {s['p99']:6.2f} | ruckig mean {k['mean']:6.2f} median "
+                                     f"{k['median']:6.2f} p99 {k['p99']:6.2f} us")
+                ra = r["ratio"]
+                lines.append(f"    ratio smoother/ruckig: mean {ra['mean_all_ticks']:.2f}x, p99 "
+                             f"{ra['p99_all_ticks']:.2f}x; replan mean "
+                             f"{ra['mean_replan_ticks'] or float('nan'):.2f}x, p99 "
+                             f"{ra['p99_replan_ticks'] or float('nan'):.2f}x")
+    tg = report["targets"]
+    lines.append(f"\ntargets: total p99 (null bus, worst) {tg['total_p99_us_worst_null_bus']:.1f} us "
+                 f"<= {TOTAL_P99_TARGET_US:g}: {tg['total_p99_le_100_us']}; smoothing within "
+                 f"{RUCKIG_RATIO_TARGET:g}x of Ruckig ({tg['ratio_statistic']}): "
+                 f"{tg['smoothing_within_3x_ruckig']}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--json", action="store_true", help="print the report as JSON")
+    ap.add_argument("--cycles", type=int, default=10000, help="cycles per run (>= 10000 for the figures)")
+    ap.add_argument("--config", default=str(DEFAULT_CONFIG_PATH), help="robot.yaml (default the seed's)")
+    args = ap.parse_args(argv)
+    if args.cycles < 1:
+        ap.error("--cycles must be >= 1")
+    report = run_bench(args.config, args.cycles)
+    print(json.dumps(report, indent=2) if args.json else format_report(report))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
