@@ -1,0 +1,114 @@
+"""The fault matrix (athena_hil/faultmatrix.py, tools/fault_matrix.py).
+
+A representative subset runs as separate tests (one drive fault with EMCY, bus-off, a CAN
+send error, a HID backlog, a boundary push, foreign frames, a refused SDO configuration);
+the whole matrix runs in ``test_full_matrix_passes`` (marked ``fault_matrix``: about 20 s
+here, so CI runs it; ``-m 'not fault_matrix'`` leaves it out while developing).
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from athena_hil import faultmatrix as fm
+
+CTX = fm.Context()
+CASES = fm.all_cases(CTX)
+FAST = [c for c in CASES if c.fast]
+JSON_KEYS = {"fault", "expected", "observed", "standstill_s", "max_abs_accel_mm_s2",
+             "records_lost", "passed"}
+# The hazards of issue 7, by the kind each row carries.
+REQUIRED_KINDS = {
+    "emcy", "heartbeat_lost", "stale_tpdo", "following_error", "can_send_error", "bus_off",
+    "bus_silence", "spacemouse_unplugged", "spacemouse_backlog", "deflection_nan",
+    "deflection_out_of_range", "unreachable_tip", "singularity", "det_sign_change",
+    "workspace_box", "workspace_l_ins", "workspace_cone", "kinematic_boundary", "joint_limit",
+    "overrun_burst", "sigint", "sigterm", "startup_pose", "unknown_node_frames", "sdo_refused",
+}
+
+
+def test_every_hazard_of_the_issue_has_a_row_and_the_subset_is_representative():
+    kinds = {c.kind for c in CASES}
+    assert REQUIRED_KINDS <= kinds, REQUIRED_KINDS - kinds
+    assert len(kinds) >= 15
+    # a drive fault on each node, each box face, both limits of each of q1..q3
+    assert {c.fault for c in CASES if c.kind == "emcy"} == {f"emcy@1:{n}" for n in (1, 2, 3, 4)}
+    faces = [c.fault for c in CASES if c.kind == "workspace_box"]
+    assert len(faces) == 6 and len({f.split(" into ")[1].split()[0] for f in faces}) == 6
+    joints = {c.fault.split(" into ")[1] for c in CASES if c.kind == "joint_limit"}
+    assert joints == {f"q{k}_{s}" for k in (1, 2, 3) for s in ("min", "max")}
+    assert 4 <= len(FAST) <= 8 and len({c.kind for c in FAST}) == len(FAST)
+
+
+@pytest.mark.parametrize("case", FAST, ids=[c.kind for c in FAST])
+def test_representative_row_passes(case, tmp_path):
+    row = fm.run_case(CTX, case, tmp_path)
+    assert row.passed, (row.observed, row.failures)
+    assert row.records_lost == 0
+    assert row.observed
+
+
+def test_a_row_whose_reaction_does_not_happen_fails(tmp_path):
+    """The checks bite: an undisturbed run checked as if a drive had faulted."""
+    def run(ctx, work, row):
+        rec = ctx.run(work / "run", "--duration", "0.5")
+        fm.check_quick_stop(ctx, rec, row, 0.2, ("drive_emcy", "drive_fault"), 0.02)
+
+    row = fm.run_case(CTX, fm.Case("no fault at all", "negative", "a quick stop", run), tmp_path)
+    assert not row.passed
+    assert any("no drive_emcy event" in f for f in row.failures)
+    assert any("no quick stop" in f for f in row.failures)
+
+
+def test_a_missing_record_row_counts_as_lost(tmp_path):
+    rec = CTX.run(tmp_path / "run", "--duration", "0.3")
+    fails: list[str] = []
+    assert fm.records_lost(rec, fails) == 0 and fails == []
+    rec.traj.pop()
+    assert fm.records_lost(rec, fails) == 1
+    assert "rows for" in fails[0]
+
+
+def test_an_exception_in_a_row_is_a_failed_row_not_a_crash(tmp_path):
+    def run(ctx, work, row):
+        raise RuntimeError("broken row")
+
+    row = fm.run_case(CTX, fm.Case("raises", "negative", "-", run), tmp_path)
+    assert not row.passed and row.failures == ["RuntimeError: broken row"]
+
+
+def test_json_output_has_the_required_keys(capsys):
+    code = fm.main(["--json", "--only", "sdo_refuse", "--only", "emcy@1:3"])
+    rows = json.loads(capsys.readouterr().out)
+    assert code == 0
+    assert [r["fault"] for r in rows] == ["emcy@1:3", "sdo_refuse@0:3=0x6065"]
+    for r in rows:
+        assert JSON_KEYS <= set(r)
+        assert isinstance(r["passed"], bool) and r["passed"]
+        assert r["records_lost"] == 0
+        assert r["standstill_s"] is None or r["standstill_s"] >= 0
+    emcy = rows[0]
+    # quick stop: the drives brake on their own within the loop's hold before disable
+    assert 0 < emcy["standstill_s"] <= fm.QUICK_STOP_HOLD_S + 2 * CTX.t_s
+    assert len(emcy["measured_joint_decel"]) == 4
+
+
+def test_table_lists_every_column_and_a_summary(tmp_path):
+    rows = [fm.run_case(CTX, next(c for c in CASES if c.kind == "sdo_refused"), tmp_path)]
+    table = fm.format_table(rows)
+    header = table.splitlines()[0]
+    for col in ("fault", "expected reaction", "observed reaction", "time to standstill",
+                "max \\|a\\|", "records lost", "passed"):
+        assert col in header
+    assert table.splitlines()[-1].startswith("1 rows, 1 fault kinds, 1 passed, 0 failed")
+
+
+@pytest.mark.fault_matrix
+def test_full_matrix_passes():
+    rows = fm.run_matrix(CASES, CTX)
+    failed = [(r.fault, r.failures) for r in rows if not r.passed]
+    assert not failed, failed
+    assert sum(r.records_lost for r in rows) == 0
+    assert len({r.kind for r in rows}) >= 15
