@@ -187,7 +187,8 @@ class _StatusLine:
 
 
 def _start_drives(args, cfg: RobotConfig, kin: Kinematics, scenario_tip, drive_faults, out: Path):
-    """The drive system, configured and enabled; returns (drives, closer, measured q)."""
+    """The drive system, configured and enabled; returns (drives, closer, measured q, the
+    simulator's can.log writer or None)."""
     from drivers.base import DriveError
 
     if args.sim:
@@ -214,7 +215,7 @@ def _start_drives(args, cfg: RobotConfig, kin: Kinematics, scenario_tip, drive_f
         drives, handle = start_simulated_system(
             cfg, initial_q=(*map(float, q123), 0.0), faults=drive_faults,
             log_path=out / "can.log", stepped=args.fast)
-        closer = handle.close
+        closer, can_log = handle.close, handle.log
     else:
         from drivers.cia402 import CiA402Drives
 
@@ -222,14 +223,14 @@ def _start_drives(args, cfg: RobotConfig, kin: Kinematics, scenario_tip, drive_f
             drives = CiA402Drives.from_config(cfg)
         except DriveError as exc:
             raise RunError(str(exc)) from None
-        closer = drives.close
+        closer, can_log = drives.close, None
     try:
         drives.configure()
         q_meas = drives.enable(0)
     except DriveError as exc:
         closer()
         raise RunError(f"drive start-up failed: {exc}") from None
-    return drives, closer, q_meas
+    return drives, closer, q_meas, can_log
 
 
 def bumpless_start(cfg: RobotConfig, kin: Kinematics, q_meas) -> tuple[float, float, float]:
@@ -252,7 +253,14 @@ def bumpless_start(cfg: RobotConfig, kin: Kinematics, q_meas) -> tuple[float, fl
 
 
 def run_main(args: argparse.Namespace) -> int:
-    """Run the main job; returns the exit code."""
+    """Run the main job; returns the exit code.
+
+    0: the run ended and its record is complete.  1 (:data:`EXIT_RECORD_INCOMPLETE`): the
+    run ended (robot stopped, drives disabled) but rows or can.log frames were lost or the
+    final summary.json could not be written, e.g. a full disk (whose recorder failure is a
+    stop request: the robot makes a controlled stop).  A run that cannot start raises
+    :class:`RunError` (exit 2 from the command line).
+    """
     # The loop pulls in every stage; imported here so other subcommands start fast.
     from .loop import STREAMS, ControlLoop
 
@@ -282,7 +290,7 @@ def run_main(args: argparse.Namespace) -> int:
         _remove_if_empty(out)
         raise RunError(str(exc)) from None
     try:
-        drives, close_drives, q_meas = _start_drives(
+        drives, close_drives, q_meas, can_log = _start_drives(
             args, cfg, kin, scenario.initial_tip_mm if scenario else None, drive_faults, out)
     except BaseException:
         inputs.close()
@@ -350,6 +358,8 @@ def run_main(args: argparse.Namespace) -> int:
         "setpoints_held": result.setpoints_held,
         "records": record_report,
         "drive_counters": dict(drives.counters),
+        "can_log": None if can_log is None else {
+            "frames": can_log.frames, "frames_lost": can_log.frames_lost, "error": can_log.error},
         "input": inputs.name,
         # Deflection values outside [-1, 1] (clamped) and NaN/inf (zeroed), by the mapper.
         "input_clamped": loop.mapper.clamped_count,
@@ -367,6 +377,9 @@ def run_main(args: argparse.Namespace) -> int:
     }
     summary["ended"] = True
     _print_summary(out, summary)
+    if can_log is not None and can_log.error:
+        print(f"athena-hil run: error: {can_log.error}: {can_log.frames_lost} frames not logged",
+              file=sys.stderr)
     try:
         write_summary(out, summary)
     except OSError as exc:   # e.g. the disk that filled up during the run
@@ -374,7 +387,7 @@ def run_main(args: argparse.Namespace) -> int:
               f"{exc.strerror or exc}; the one written at start remains", file=sys.stderr)
         return EXIT_RECORD_INCOMPLETE
     lost = record_report["records_lost"] if record_report else 0
-    return 0 if lost == 0 else EXIT_RECORD_INCOMPLETE
+    return 0 if lost == 0 and not (can_log and can_log.error) else EXIT_RECORD_INCOMPLETE
 
 
 def write_summary(out: Path, summary: dict) -> None:
@@ -401,7 +414,10 @@ def _print_summary(out: Path, s: dict) -> None:
     print(f"run: {s['mode']}, input {s['input']}, {s['cycles']} cycles at {s['rate_hz']:g} Hz, "
           f"{s['overruns']} overruns")
     print(f"final tip: [{tip}] mm; max |a| = {s['max_abs_accel_mm_s2']:.3f} mm/s^2")
-    print(f"stop: {s['stop_reason']}; watchdog events: {len(s['watchdog_events'])}")
+    still = s["standstill_time_s"]
+    print(f"stop: {s['stop_reason']}; "
+          + (f"at standstill at {still:.3f} s" if still is not None else "no controlled standstill")
+          + f"; watchdog events: {len(s['watchdog_events'])}")
     for ev in s["watchdog_events"][:10]:
         print(f"  {ev['time_s']:8.3f} s  {ev['kind']}: {ev['detail']}")
     rec = s["records"] or {}

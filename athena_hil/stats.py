@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import argparse
 import bisect
+import io
 import json
 import math
 import sys
@@ -283,7 +284,10 @@ def load_bus_times(path: Path, offset_ns: int) -> tuple[list[int], list[int]]:
     rpdo_ns: list[int] = []
     frames = 0
     try:
-        with can.LogReader(path) as reader:
+        text = path.read_text(encoding="ascii")
+        # A killed run's log may end in a cut-short line: read up to it.
+        text = text[:text.rfind("\n") + 1]
+        with can.CanutilsLogReader(io.StringIO(text)) as reader:
             for msg in reader:
                 frames += 1
                 if msg.is_error_frame or msg.is_extended_id or msg.is_remote_frame:

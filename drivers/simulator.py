@@ -596,6 +596,8 @@ class CanLogger:
         self.bus = can.Bus(interface="virtual", channel=channel)
         self.writer = can.Logger(str(self.path))
         self.frames = 0
+        self.frames_lost = 0
+        self.error: str | None = None      # the first write failure (e.g. disk full), or None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="can-logger", daemon=True)
         self._thread.start()
@@ -604,17 +606,29 @@ class CanLogger:
         while not self._stop.is_set():
             msg = self.bus.recv(0.02)
             if msg is not None:
+                self._write(msg)
+
+    def _write(self, msg: can.Message) -> None:
+        # A failed write (a full disk) loses the log, never the bus: counted and reported.
+        if self.error is None:
+            try:
                 self.writer.on_message_received(msg)
                 self.frames += 1
+                return
+            except OSError as exc:
+                self.error = f"writing {self.path}: {exc.strerror or exc}"
+        self.frames_lost += 1
 
     def close(self) -> None:
         """Write what is still queued, then close the file."""
         self._stop.set()
         self._thread.join()
         while (msg := self.bus.recv(0)) is not None:
-            self.writer.on_message_received(msg)
-            self.frames += 1
-        self.writer.stop()
+            self._write(msg)
+        try:
+            self.writer.stop()
+        except OSError as exc:
+            self.error = self.error or f"closing {self.path}: {exc.strerror or exc}"
         self.bus.shutdown()
 
 
