@@ -49,7 +49,7 @@ import yaml
 
 from . import config as config_mod
 from .kinematics import Kinematics
-from .loop import QUICK_STOP_HOLD_S
+from .loop import quick_stop_hold_ticks
 from .recorder import read_csv_rows
 
 XYZ = ("x", "y", "z")
@@ -386,9 +386,13 @@ def check_quick_stop(ctx: Context, run: RunRecord, row: MatrixRow, fault_s: floa
         row.observed = (f"{detected}; quick stop at {qs_s:.2f} s, targets held; no feedback after "
                         "it (the drives' own SYNC/heartbeat-loss reaction stops them)")
         return
-    if m.after_quick_stop_s > QUICK_STOP_HOLD_S:
+    hold_s = quick_stop_hold_ticks(ctx.cfg) * ctx.t_s
+    if m.after_quick_stop_s > hold_s:
         fails.append(f"drives still moving {m.after_quick_stop_s:.3f} s after the quick stop "
-                     f"(hold {QUICK_STOP_HOLD_S} s, then disable)")
+                     f"(hold {hold_s:g} s, then disable)")
+    if len(run.traj) - 1 - qs_row < quick_stop_hold_ticks(ctx.cfg):
+        fails.append(f"disabled {len(run.traj) - 1 - qs_row} ticks after the quick stop, "
+                     f"before the hold of {quick_stop_hold_ticks(ctx.cfg)} ticks")
     row.standstill_s = qs_s - fault_s + m.after_quick_stop_s
     row.observed = (f"{detected}; quick stop at {qs_s:.2f} s, targets held; drives at rest "
                     f"{m.after_quick_stop_s:.2f} s later (TPDO1); max decel q1 {m.joint_decel[0]:.0f}, "

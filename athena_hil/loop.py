@@ -51,8 +51,18 @@ STREAMS = (TRAJECTORY, TIMING, EVENTS)
 _TRAJ, _TIMING, _EVENTS = range(3)
 
 # After a CiA 402 quick stop the drives decelerate on their own; the loop keeps
-# SYNC going this long before it disables them.
+# SYNC going at least this long before it disables them (quick_stop_hold_ticks).
 QUICK_STOP_HOLD_S = 0.2
+
+
+def quick_stop_hold_ticks(cfg: RobotConfig) -> int:
+    """Ticks of SYNC after a quick stop before the drives are disabled: QUICK_STOP_HOLD_S, or,
+    if longer, the slowest joint's braking time from its max_velocity on 0x6085 (its
+    max_acceleration) plus 2 ticks.  Disabling a drive that still moves lets it coast."""
+    t_s = cfg.timing.setpoint_period_s
+    j = cfg.limits.joints
+    brake_s = max(v / a for v, a in zip(j.max_velocity, j.max_acceleration))
+    return max(1, round(QUICK_STOP_HOLD_S / t_s), math.ceil(brake_s / t_s - 1e-9) + 2)
 
 
 @dataclass
@@ -107,6 +117,7 @@ class ControlLoop:
         self.smoother = Smoother(cfg.timing, (*start_tip_mm, start_q[3]),
                                  q4_channel=cfg.command.twist_enabled)
         self.watchdog = Watchdog(cfg, kinematics)
+        self.quick_stop_hold_ticks = quick_stop_hold_ticks(cfg)
         self.last_q = tuple(start_q)
         self.result = RunResult()
         self.tick = 0
@@ -180,7 +191,7 @@ class ControlLoop:
                 if self.watchdog.state is WatchdogState.QUICK_STOP and quick_stop_until is None:
                     # The quick stop itself carries this cycle's RPDOs and SYNC.
                     self.drives.quick_stop()
-                    quick_stop_until = k + max(1, round(QUICK_STOP_HOLD_S / t.setpoint_period_s))
+                    quick_stop_until = k + self.quick_stop_hold_ticks
                     self.result.stop_tick = k
                     self.result.setpoints_held += 1
                 else:

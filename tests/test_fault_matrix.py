@@ -91,7 +91,7 @@ def test_json_output_has_the_required_keys(capsys):
         assert r["standstill_s"] is None or r["standstill_s"] >= 0
     emcy = rows[0]
     # quick stop: the drives brake on their own within the loop's hold before disable
-    assert 0 < emcy["standstill_s"] <= fm.QUICK_STOP_HOLD_S + 2 * CTX.t_s
+    assert 0 < emcy["standstill_s"] <= (fm.quick_stop_hold_ticks(CTX.cfg) + 2) * CTX.t_s
     assert len(emcy["measured_joint_decel"]) == 4
 
 
@@ -112,3 +112,22 @@ def test_full_matrix_passes():
     assert not failed, failed
     assert sum(r.records_lost for r in rows) == 0
     assert len({r.kind for r in rows}) >= 15
+
+
+def test_the_quick_stop_hold_covers_the_slowest_joints_braking(tmp_path):
+    """With q2 braking at 100 mm/s^2 from max_velocity 50 mm/s (0.5 s), the loop keeps SYNC
+    going 0.5 s + 2 ticks after the quick stop, not the default 0.2 s, before disabling."""
+    path = CTX.write_config(tmp_path / "robot.yaml", lambda d: d["limits"]["joints"].update(
+        max_acceleration=[500.0, 100.0, 10.0, 20.0]))
+    ctx = fm.Context(path)
+    assert fm.quick_stop_hold_ticks(CTX.cfg) == round(0.2 / CTX.t_s)
+    assert fm.quick_stop_hold_ticks(ctx.cfg) == round(0.5 / CTX.t_s) + 2
+    scen = ctx.write_scenario(tmp_path / "move.yaml", [(0.1, (0.0, 0.0, 0.9))], 3.0)
+    rec = ctx.run(tmp_path / "run", "--config", str(path), "--scenario", str(scen),
+                  "--fault", "emcy@1.0:1")
+    row = fm.MatrixRow("emcy", "emcy", "-")
+    fm.check_quick_stop(ctx, rec, row, 1.0, ("drive_emcy", "drive_fault"), 2 * CTX.t_s,
+                        contains="node 1")
+    assert not row.failures, row.failures
+    qs_row = rec.states().index("QUICK_STOP")
+    assert len(rec.traj) - 1 - qs_row == fm.quick_stop_hold_ticks(ctx.cfg)
