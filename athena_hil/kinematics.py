@@ -127,6 +127,15 @@ class JointState:
     det_A_normalised: float   # det(A) * q3_row_length_mm, dimensionless
 
 
+class PointState(NamedTuple):
+    """Joint position, det(A) and reachability margins of one tip at rest (no derivatives)."""
+    q1_mm: float
+    q2_mm: float
+    q3_rad: float
+    det_A_normalised: float
+    margins: tuple[float, ...]   # MARGIN_NAMES order, mm, > 0 inside
+
+
 @dataclass(frozen=True)
 class Reachability:
     """Diagnosis of one tip: which conditions fail, the margins, the conditioning."""
@@ -385,6 +394,23 @@ class Kinematics:
         if not math.isfinite(dq1 + dq2 + dq3 + ddq1 + ddq2 + ddq3 + det):
             raise self._non_finite((x_mm, y_mm, z_mm), (vx, vy, vz), (ax, ay, az))
         return JointState(s.q1, s.q2, s.q3, dq1, dq2, dq3, ddq1, ddq2, ddq3, det, det * p.row3_mm)
+
+    def point_state(self, x_mm: float, y_mm: float, z_mm: float) -> PointState:
+        """Q, det(A) normalised and the margins of one reachable tip, from one pass of the
+        closed form (the watchdog's point checks: no jet, margins without a second pass).
+
+        The same formulas and values as :meth:`joint_state` and :meth:`margins`; raises
+        UnreachableError for a tip outside the workspace or det(A) not finite there.
+        """
+        p = self._p
+        s = self._pose(x_mm, y_mm, z_mm)
+        if s is None:
+            raise self._unreachable((x_mm, y_mm, z_mm))
+        det = _det_a(p, s)
+        if not math.isfinite(det):
+            raise self._non_finite((x_mm, y_mm, z_mm), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        return PointState(s.q1, s.q2, s.q3, det * p.row3_mm,
+                          _margin_values(p, s.l, s.c, abs(s.h), s.D))
 
     def margins(self, tip_mm) -> dict[str, float]:
         """Reachability margins in mm (> 0 inside), keys MARGIN_NAMES, for one tip.

@@ -423,11 +423,15 @@ class Watchdog:
         self._js, self._js_tip = js, (x, y, z)
         return js
 
-    def _margins_into(self, m: list[float], x: float, y: float, z: float, js: JointState) -> None:
-        """Every boundary's margin at tip (x, y, z) with its IKM ``js`` (native units, > 0 inside)."""
+    def _margins_into(self, m: list[float], x: float, y: float, z: float, js,
+                      kin_margins: Sequence[float] | None = None) -> None:
+        """Every boundary's margin at tip (x, y, z) with its IKM ``js`` (native units, > 0 inside);
+        ``kin_margins``: the kinematics' margins of that tip if already known (a PointState's)."""
         self._workspace_into(m, x, y, z)
         i = self._box_end
-        for value in self.kin.margins((x, y, z)).values():
+        if kin_margins is None:
+            kin_margins = self.kin.margins((x, y, z)).values()
+        for value in kin_margins:
             m[i] = value
             i += 1
         for q, (lo, hi) in zip((js.q1_mm, js.q2_mm, js.q3_rad), self._qlim):
@@ -460,13 +464,13 @@ class Watchdog:
             step = [x, y, z]
             step[k] += h
             try:
-                js = self.kin.joint_state(step[0], step[1], step[2], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+                ps = self.kin.point_state(step[0], step[1], step[2])
                 sgn = 1.0
             except UnreachableError:    # within a micrometre of a boundary: step the other way
                 step[k] -= 2.0 * h
-                js = self.kin.joint_state(step[0], step[1], step[2], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+                ps = self.kin.point_state(step[0], step[1], step[2])
                 sgn = -1.0
-            self._margins_into(mx, step[0], step[1], step[2], js)
+            self._margins_into(mx, step[0], step[1], step[2], ps, ps.margins)
             for j in range(len(m)):
                 self._g[j][k] = sgn * (mx[j] - m[j]) / h
         for j, g in enumerate(self._g):
@@ -634,10 +638,10 @@ class Watchdog:
             self._workspace_into(mx, ex, ey, ez)
         else:
             try:
-                js = self.kin.joint_state(ex, ey, ez, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+                ps = self.kin.point_state(ex, ey, ez)
             except (UnreachableError, ValueError):
                 return active      # the rest point is out of reach: every nearby boundary counts
-            self._margins_into(mx, ex, ey, ez, js)
+            self._margins_into(mx, ex, ey, ez, ps, ps.margins)
         for j in active:
             need = self._clear[j] * self._gn[j]
             if mx[j] < min(need, m[j]) - _EPS_MM:
