@@ -79,9 +79,14 @@ from drivers.simulator import start_simulated_system
 
 STAGES = ("input_us", "poll_us", "watchdog_us", "smoothing_us", "kinematics_us", "encode_us",
           "record_us")
+SEQUENCES = ("table1", "boundary")
+RATES = ("config", "1khz")
 TOTAL_P99_TARGET_US = 100.0
 RUCKIG_RATIO_TARGET = 3.0
 _clock = time.perf_counter_ns
+# CPU time of this thread: what the cycle costs, without the time other processes of this
+# shared machine took the core away (wall time includes that; both are reported).
+_cpu_clock = time.thread_time_ns
 
 # The corner sequence: toward +y -z (E3, q3_max, l_ins_max, det(A) within a few mm), a
 # little +x, then rest, back, rest; every BOUNDARY_PERIOD_S.
@@ -143,7 +148,9 @@ class Probe:
         self.acc = dict.fromkeys(STAGES, 0)
         self.per_cycle = {name: [] for name in STAGES}
         self.total: list[int] = []
+        self.total_cpu: list[int] = []
         self.excluded_ns = 0          # simulator time inside the cycle (not ours)
+        self.excluded_cpu_ns = 0
         self.active = False
         self.targets: list[tuple] = []
         self.replans: list[bool] = []
@@ -167,15 +174,18 @@ class Probe:
 
     def excluded(self, fn):
         def wrapper(*args, **kwargs):
+            c0 = _cpu_clock()
             t0 = _clock()
             try:
                 return fn(*args, **kwargs)
             finally:
                 self.excluded_ns += _clock() - t0
+                self.excluded_cpu_ns += _cpu_clock() - c0
         return wrapper
 
-    def close_cycle(self, cycle_ns: int) -> None:
+    def close_cycle(self, cycle_ns: int, cycle_cpu_ns: int) -> None:
         self.total.append(cycle_ns)
+        self.total_cpu.append(cycle_cpu_ns)
         if self.staged:
             for name in STAGES:
                 self.per_cycle[name].append(self.acc[name])
@@ -188,15 +198,19 @@ class BenchClock(SteppedClock):
     def __init__(self, probe: Probe):
         super().__init__(0)
         self.probe = probe
-        self._wake = None
-        self._ex = 0
+        self._wake = self._wake_cpu = None
+        self._ex = self._ex_cpu = 0
 
     def sleep_until(self, deadline_ns: int, spin_margin_ns: int) -> int:
         t = _clock()
+        c = _cpu_clock()
+        p = self.probe
         if self._wake is not None:
-            self.probe.close_cycle(t - self._wake - (self.probe.excluded_ns - self._ex))
+            p.close_cycle(t - self._wake - (p.excluded_ns - self._ex),
+                          c - self._wake_cpu - (p.excluded_cpu_ns - self._ex_cpu))
         out = super().sleep_until(deadline_ns, spin_margin_ns)
-        self._ex = self.probe.excluded_ns
+        self._ex, self._ex_cpu = p.excluded_ns, p.excluded_cpu_ns
+        self._wake_cpu = _cpu_clock()
         self._wake = _clock()
         return out
 
@@ -352,11 +366,13 @@ def _stage_stats(probe: Probe) -> dict:
     return {name: summarise(probe.per_cycle[name], 1e3) for name in STAGES}
 
 
-def bench_config(label: str, cfg: RobotConfig, cycles: int, work_dir: Path) -> dict:
+def bench_config(label: str, cfg: RobotConfig, cycles: int, work_dir: Path,
+                 names: tuple[str, ...] = SEQUENCES) -> dict:
     t = cfg.timing
     tip0 = cfg.initial_tip_mm
     sequences = {"table1": table1_sequence(cycles, t.setpoint_period_s),
                  "boundary": boundary_sequence(cycles, t.setpoint_period_s, tip0)}
+    sequences = {n: sequences[n] for n in names}
     out = {"rate_hz": t.rate_hz, "setpoint_period_s": t.setpoint_period_s,
            "input_period_s": t.input_period_s, "accel_time_s": t.accel_time_s,
            "gc_frozen": cfg.loop.realtime.enabled and cfg.loop.realtime.freeze_gc,
@@ -368,6 +384,7 @@ def bench_config(label: str, cfg: RobotConfig, cycles: int, work_dir: Path) -> d
             plain = run_sequence(cfg, sc, staged=False, bus=bus, work_dir=work_dir)
             figures = _stage_stats(staged)
             figures["total_us"] = summarise(plain.total, 1e3)
+            figures["total_cpu_us"] = summarise(plain.total_cpu, 1e3)
             figures["total_instrumented_us"] = summarise(staged.total, 1e3)
             entry[f"{bus}_bus"] = figures
             if bus == "null":
@@ -376,9 +393,14 @@ def bench_config(label: str, cfg: RobotConfig, cycles: int, work_dir: Path) -> d
     return out
 
 
-def run_bench(config_path: str, cycles: int) -> dict:
+def run_bench(config_path: str, cycles: int, rates: tuple[str, ...] = RATES,
+              names: tuple[str, ...] = SEQUENCES) -> dict:
     base = load_config(config_path)
-    configs = {f"seed {base.timing.rate_hz:g} Hz": base, "1 kHz (--rate-hz 1000)": base.with_rate(1000.0)}
+    configs = {}
+    if "config" in rates:
+        configs[f"config {base.timing.rate_hz:g} Hz"] = base
+    if "1khz" in rates:
+        configs["1 kHz (--rate-hz 1000)"] = base.with_rate(1000.0)
     report = {"command": "python3 tools/bench_cycle.py " + " ".join(sys.argv[1:]),
               "config": str(base.source), "cycles_per_run": cycles,
               "machine": {"python": platform.python_version(), "cpus": os.cpu_count(),
@@ -389,15 +411,17 @@ def run_bench(config_path: str, cycles: int) -> dict:
               "configs": {}}
     with tempfile.TemporaryDirectory(prefix="bench-cycle-") as tmp:
         for label, cfg in configs.items():
-            report["configs"][label] = bench_config(label, cfg, cycles, Path(tmp))
-    worst_p99 = max(seq[f"{bus}_bus"]["total_us"]["p99"]
-                    for c in report["configs"].values() for seq in c["sequences"].values()
-                    for bus in ("null",))
+            report["configs"][label] = bench_config(label, cfg, cycles, Path(tmp), names)
+    def worst(key):
+        return max(seq["null_bus"][key]["p99"] for c in report["configs"].values()
+                   for seq in c["sequences"].values())
     ratios = [seq["ruckig"]["ratio"] for c in report["configs"].values()
               for seq in c["sequences"].values() if seq["ruckig"] is not None]
     report["targets"] = {
-        "total_p99_us_worst_null_bus": worst_p99,
-        "total_p99_le_100_us": worst_p99 <= TOTAL_P99_TARGET_US,
+        "total_p99_us_worst_null_bus": worst("total_us"),
+        "total_cpu_p99_us_worst_null_bus": worst("total_cpu_us"),
+        "total_p99_le_100_us": worst("total_us") <= TOTAL_P99_TARGET_US,
+        "total_cpu_p99_le_100_us": worst("total_cpu_us") <= TOTAL_P99_TARGET_US,
         "smoothing_over_ruckig_mean_worst": max((r["mean_all_ticks"] for r in ratios), default=None),
         "smoothing_over_ruckig_replan_mean_worst": max(
             (r["mean_replan_ticks"] for r in ratios if r["mean_replan_ticks"] is not None), default=None),
@@ -412,7 +436,7 @@ def run_bench(config_path: str, cycles: int) -> dict:
 def format_report(report: dict) -> str:
     lines = [f"bench_cycle: {report['cycles_per_run']} cycles per run, config {report['config']}, "
              f"load average at start {report['machine']['loadavg_at_start'][0]:.2f}"]
-    cols = STAGES + ("total_us", "total_instrumented_us")
+    cols = STAGES + ("total_us", "total_cpu_us", "total_instrumented_us")
     for label, c in report["configs"].items():
         for seq_name, seq in c["sequences"].items():
             for bus in ("null_bus", "virtual_bus"):
@@ -436,8 +460,9 @@ def format_report(report: dict) -> str:
                              f"{ra['mean_replan_ticks'] or float('nan'):.2f}x, p99 "
                              f"{ra['p99_replan_ticks'] or float('nan'):.2f}x")
     tg = report["targets"]
-    lines.append(f"\ntargets: total p99 (null bus, worst) {tg['total_p99_us_worst_null_bus']:.1f} us "
-                 f"<= {TOTAL_P99_TARGET_US:g}: {tg['total_p99_le_100_us']}; smoothing within "
+    lines.append(f"\ntargets: total p99 (null bus, worst case) wall {tg['total_p99_us_worst_null_bus']:.1f} us, "
+                 f"CPU {tg['total_cpu_p99_us_worst_null_bus']:.1f} us <= {TOTAL_P99_TARGET_US:g}: "
+                 f"wall {tg['total_p99_le_100_us']}, CPU {tg['total_cpu_p99_le_100_us']}; smoothing within "
                  f"{RUCKIG_RATIO_TARGET:g}x of Ruckig ({tg['ratio_statistic']}): "
                  f"{tg['smoothing_within_3x_ruckig']}")
     return "\n".join(lines)
@@ -449,10 +474,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="print the report as JSON")
     ap.add_argument("--cycles", type=int, default=10000, help="cycles per run (>= 10000 for the figures)")
     ap.add_argument("--config", default=str(DEFAULT_CONFIG_PATH), help="robot.yaml (default the seed's)")
+    ap.add_argument("--rates", nargs="+", choices=RATES, default=list(RATES),
+                    help="the config's own rate and/or the same at 1 kHz (default both)")
+    ap.add_argument("--sequences", nargs="+", choices=SEQUENCES, default=list(SEQUENCES))
     args = ap.parse_args(argv)
     if args.cycles < 1:
         ap.error("--cycles must be >= 1")
-    report = run_bench(args.config, args.cycles)
+    report = run_bench(args.config, args.cycles, tuple(args.rates), tuple(args.sequences))
     print(json.dumps(report, indent=2) if args.json else format_report(report))
     return 0
 
