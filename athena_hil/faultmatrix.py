@@ -550,9 +550,11 @@ def _controlled_case(fault: str, kind: str, expected: str, args: Callable[[Conte
     return Case(fault, kind, expected, run, fast)
 
 
-def _sim_mouse(ctx: Context, work: Path, fault: str, events=None, duration_s: float = 3.0) -> list[str]:
+def _sim_mouse(ctx: Context, work: Path, fault: str | None, events=None,
+               duration_s: float = 3.0) -> list[str]:
+    """Arguments of a run whose hand is the simulated space mouse (with ``fault`` if given)."""
     scen = ctx.write_scenario(work / "hand.yaml", events or [(0.1, (0.0, 0.0, 0.9))], duration_s)
-    return ["--input", "sim-spacemouse", "--scenario", str(scen), "--fault", fault]
+    return ["--input", "sim-spacemouse", "--scenario", str(scen)] + (["--fault", fault] if fault else [])
 
 
 def controlled_cases() -> list[Case]:
@@ -604,7 +606,7 @@ def case_hid_backlog() -> Case:
         events = [(0.1, (0.0, 0.0, 0.9)), (release, (0.0, 0.0, 0.0))]
         n = 1000
         rec = ctx.run(work / "run", *_sim_mouse(ctx, work, f"hid_backlog@{release:g}={n}", events))
-        ref = ctx.run(work / "ref", *_sim_mouse(ctx, work, f"hid_silent@99", events))
+        ref = ctx.run(work / "ref", *_sim_mouse(ctx, work, None, events))
         fails = row.failures
         if not (_started(rec, fails) and _started(ref, fails)):
             return
