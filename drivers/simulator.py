@@ -25,6 +25,7 @@ import contextlib
 import math
 import struct
 import threading
+import time
 import uuid
 from collections import deque
 from dataclasses import dataclass, field
@@ -589,47 +590,74 @@ class DriveSimulator:
 
 class CanLogger:
     """Every frame on a virtual channel to a python-can log file (writer chosen by suffix:
-    .log candump, .asc, .blf), from its own bus and thread."""
+    .log candump, .asc, .blf), written by the simulator's bus (:class:`LoggedBus`): the
+    simulator receives every frame on the channel but its own and logs those it sends, so
+    the log needs no receiver of its own.  (python-can's virtual bus deep-copies each frame
+    for each receiver, ~9 us a copy, paid by the sender: a logging receiver made every
+    master send twice as dear.)"""
 
     def __init__(self, channel: str, path: Path):
         self.path = Path(path)
-        self.bus = can.Bus(interface="virtual", channel=channel)
+        self.channel = channel
         self.writer = can.Logger(str(self.path))
         self.frames = 0
         self.frames_lost = 0
         self.error: str | None = None      # the first write failure (e.g. disk full), or None
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="can-logger", daemon=True)
-        self._thread.start()
+        self._lock = threading.Lock()
 
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            msg = self.bus.recv(0.02)
-            if msg is not None:
-                self._write(msg)
-
-    def _write(self, msg: can.Message) -> None:
-        # A failed write (a full disk) loses the log, never the bus: counted and reported.
-        if self.error is None:
-            try:
-                self.writer.on_message_received(msg)
-                self.frames += 1
-                return
-            except OSError as exc:
-                self.error = f"writing {self.path}: {exc.strerror or exc}"
-        self.frames_lost += 1
+    def write(self, msg: can.Message) -> None:
+        """Log one frame (thread-safe)."""
+        with self._lock:
+            # A failed write (a full disk) loses the log, never the bus: counted and reported.
+            if self.error is None:
+                try:
+                    self.writer.on_message_received(msg)
+                    self.frames += 1
+                    return
+                except OSError as exc:
+                    self.error = f"writing {self.path}: {exc.strerror or exc}"
+            self.frames_lost += 1
 
     def close(self) -> None:
-        """Write what is still queued, then close the file."""
-        self._stop.set()
-        self._thread.join()
-        while (msg := self.bus.recv(0)) is not None:
-            self._write(msg)
-        try:
-            self.writer.stop()
-        except OSError as exc:
-            self.error = self.error or f"closing {self.path}: {exc.strerror or exc}"
-        self.bus.shutdown()
+        """Close the file (the simulator's bus has written everything by now)."""
+        with self._lock:
+            try:
+                self.writer.stop()
+            except OSError as exc:
+                self.error = self.error or f"closing {self.path}: {exc.strerror or exc}"
+
+
+class LoggedBus(can.BusABC):
+    """The simulator's virtual bus, writing every frame it receives or sends to a :class:`CanLogger`."""
+
+    def __init__(self, inner: can.BusABC, log: CanLogger):
+        super().__init__(channel=getattr(inner, "channel_info", "virtual"))
+        self.inner = inner
+        self.log = log
+        self.channel_info = getattr(inner, "channel_info", "virtual")
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        # The virtual bus stamps only the receivers' copies (at the start of send): alike here.
+        stamp = time.time()
+        self.inner.send(msg, timeout)
+        msg.timestamp = stamp
+        msg.channel = self.log.channel
+        self.log.write(msg)
+
+    def _recv_internal(self, timeout: float | None):
+        msg = self.inner.recv(timeout)
+        if msg is not None:
+            self.log.write(msg)
+        return msg, False
+
+    def drain(self) -> None:
+        """Log the frames still queued (sent after the simulator stopped serving)."""
+        while (msg := self.inner.recv(0)) is not None:
+            self.log.write(msg)
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        self.inner.shutdown()
 
 
 @dataclass
@@ -665,6 +693,8 @@ class SimulatorHandle:
             self.drives.close()
         finally:
             self.simulator.stop()
+            if isinstance(self.simulator.bus, LoggedBus):
+                self.simulator.bus.drain()
             for bus in self._buses + [self.drives.bus, self.simulator.bus]:
                 bus.shutdown()
             if self.log is not None:
@@ -691,8 +721,10 @@ def start_simulated_system(cfg, initial_q: Sequence[float] | None = None,
     ``initial_q`` (axis units) is where the drives stand; default the middle of the joint limits.
     """
     channel = channel or f"athena-sim-{uuid.uuid4().hex[:12]}"
-    log = CanLogger(channel, log_path) if log_path is not None else None   # first: sees everything
+    log = CanLogger(channel, log_path) if log_path is not None else None
     sim_bus = can.Bus(interface="virtual", channel=channel)
+    if log is not None:
+        sim_bus = LoggedBus(sim_bus, log)       # sees every frame but its own, logs those too
     master_bus = can.Bus(interface="virtual", channel=channel)
     faults = list(faults)
     adapter = None
