@@ -149,6 +149,7 @@ class ControlLoop:
                 if sampled:
                     sample = self.inputs.sample(k, now_s)
                     mapped = self.mapper.map(sample.deflection)
+                    self.watchdog.input_hygiene(k, mapped)
 
                 # -- operator, scenario end and recorder health become stop requests
                 reason = self.stop_request()

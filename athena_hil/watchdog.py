@@ -168,6 +168,7 @@ class Watchdog:
         self._a_last = [0.0, 0.0, 0.0, 0.0]
         self._stop_deadline: int | None = None
         self._announced: set[str] = set()
+        self._input_reported: set[str] = set()
         self._reported: set = set()
         self._js: JointState | None = None          # IKM of the smoother's current tip
         self._js_tip: tuple[float, float, float] | None = None
@@ -288,6 +289,21 @@ class Watchdog:
             self.stop_kind = StopKind.CONTROLLED
             self.stop_reason = f"{event_kind}: {detail}"
             self._stop_deadline = tick + self.stop_timeout_ticks
+
+    def input_hygiene(self, tick: int, mapped) -> None:
+        """Report deflections that the command mapper zeroed (NaN/inf) or clamped (outside
+        [-1, 1]): logged, no stop (the mapping already made them safe).  One event per
+        episode, when a clean sample follows a bad one it is re-armed."""
+        for what, flags in (("input_non_finite", mapped.non_finite), ("input_clamped", mapped.clamped)):
+            if any(flags):
+                if what not in self._input_reported:
+                    self._input_reported.add(what)
+                    axes = ", ".join(n for n, f in zip(("x", "y", "z", "twist"), flags) if f)
+                    self._event(tick, what, f"deflection {axes}: "
+                                + ("not a finite number, mapped to 0" if what == "input_non_finite"
+                                   else "outside [-1, 1], clamped"))
+            else:
+                self._input_reported.discard(what)
 
     def request_stop(self, tick: int, reason: str) -> None:
         """A controlled stop asked for from outside (operator, signal, end of scenario)."""

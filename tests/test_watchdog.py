@@ -515,3 +515,33 @@ def test_a_persisting_condition_is_recorded_once_while_stopping():
         wd.scale_targets(k, sm, zero, input_fault="space mouse lost: device closed")
     kinds = [e.kind for e in wd.events]
     assert kinds.count("joint_velocity_limit") == 1 and kinds.count("input_fault") == 1
+
+
+def test_a_controlled_stop_that_does_not_reach_rest_escalates_to_a_quick_stop():
+    """The smoother is told to stop but (as if a stage were stuck) is never stepped: after
+    stop_timeout_ticks the watchdog escalates to a CiA 402 quick stop."""
+    wd = Watchdog(CFG, KIN)
+    sm = Smoother(CFG.timing, X0, q4_channel=False)
+    sm.set_targets([(5.0, 30.0), (0.0, 0.0), (0.0, 0.0)])
+    sm.step()                                   # moving: not at rest
+    rest = [(0.0, 30.0), (0.0, 0.0), (0.0, 0.0), (0.0, 0.0)]
+    wd.request_stop(0, "test")
+    k = 0
+    while wd.state is WatchdogState.STOPPING and k < 10 * wd.stop_timeout_ticks:
+        k += 1
+        wd.scale_targets(k, sm, rest)
+    assert wd.state is WatchdogState.QUICK_STOP
+    assert k == wd.stop_timeout_ticks + 1
+    assert any(e.kind == "stop_timeout" for e in wd.events)
+
+
+def test_zeroed_and_clamped_deflections_are_reported_once_per_episode():
+    mapper = CommandMapper(CFG.command)
+    wd = Watchdog(CFG, KIN)
+    for k, d in enumerate([(math.nan, 0, 0), (math.nan, 0, 0), (0.2, 0, 0), (0, math.inf, 1.7),
+                           (0, 0, 1.5)]):
+        wd.input_hygiene(k, mapper.map(d))
+    kinds = [(e.tick, e.kind) for e in wd.events]
+    assert kinds == [(0, "input_non_finite"), (3, "input_non_finite"), (3, "input_clamped")]
+    assert "x" in wd.events[0].detail and "y" in wd.events[1].detail and "z" in wd.events[2].detail
+    assert wd.state is WatchdogState.RUNNING      # reported, not a stop: the mapping made them safe
