@@ -1,0 +1,40 @@
+"""Smoke test of tools/bench_cycle.py: it runs the real loop for a few cycles and reports every
+stage (no timing assertions: the figures are the tool's output, not a test's)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+TOOL = Path(__file__).resolve().parents[1] / "tools" / "bench_cycle.py"
+
+
+def _tool():
+    spec = importlib.util.spec_from_file_location("bench_cycle", TOOL)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["bench_cycle"] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_bench_reports_every_stage_for_both_configs_and_buses(capsys):
+    bench = _tool()
+    assert bench.main(["--json", "--cycles", "30"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert len(report["configs"]) == 2
+    rates = sorted(c["rate_hz"] for c in report["configs"].values())
+    assert rates == [100.0, 1000.0]
+    for c in report["configs"].values():
+        assert set(c["sequences"]) == {"table1", "boundary"}
+        for seq in c["sequences"].values():
+            for bus in ("null_bus", "virtual_bus"):
+                for key in (*bench.STAGES, "total_us", "total_cpu_us"):
+                    stats = seq[bus][key]
+                    assert stats["count"] >= 30, (bus, key)
+                    assert 0.0 <= stats["median"] <= stats["p99"], (bus, key)
+            r = seq["ruckig"]
+            if r is not None:                 # ruckig is the optional 'bench' extra
+                assert r["ticks"] >= 30 and r["ruckig_us"]["count"] == r["ticks"]
+    assert set(report["targets"]) >= {"total_p99_le_100_us", "smoothing_within_3x_ruckig"}
