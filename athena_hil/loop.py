@@ -138,6 +138,11 @@ class ControlLoop:
         rec = self.recorder.record
         period_ns = self.scheduler.period_ns
         k = 0
+        # A thread waiting for the GIL is handed it after the switch interval at the latest
+        # (CPython's default 5 ms, longer than a 1 kHz period): half a period bounds how long
+        # the loop waits for it after waking, and the in-process simulator while the loop overruns.
+        switch_interval_s = sys.getswitchinterval()
+        sys.setswitchinterval(min(switch_interval_s, 0.5 * t.setpoint_period_s))
         try:
             while True:
                 wake = self.scheduler.wait()
@@ -257,6 +262,7 @@ class ControlLoop:
                 self.scheduler.end_cycle()
                 k += 1
         finally:
+            sys.setswitchinterval(switch_interval_s)
             self._finish(k)
         return self.result
 
