@@ -21,7 +21,8 @@ the outer one.  Per cycle:
 - ``record_us``: ``Recorder.record`` (pickle + non-blocking pipe write);
 - ``total_us``: wake-up to the next sleep, from a second run of the same
   sequence WITHOUT the stage timers (their own cost, ~0.1 us per call, is not in
-  it); ``total_instrumented_us`` is the same with them.
+  it); ``total_cpu_us`` the same cycle on the thread's CPU clock (without the time
+  other processes took the core); ``total_instrumented_us`` the run with the timers.
 
 Each with ``median`` and ``p99`` (and the rest of :func:`athena_hil.stats.summarise`).
 It is run once more with a real python-can ``virtual`` bus: the master sends on
@@ -46,7 +47,7 @@ STRETCH_JERK_FACTOR * a_max / dt as max_jerk): per tick, all ticks and replan
 ticks (a target changed) separately.  Ruckig is the optional ``bench`` extra
 (``pip install -e '.[bench]'``); without it that part is left out.
 
-Targets (issue 6): total compute p99 <= 100 us in every case; smoothing within
+Targets (issue 6): total compute p99 <= 100 us in every case (wall and CPU); smoothing within
 3x of Ruckig, compared on the per-tick MEAN over all ticks and on replan ticks
 (p99 ratios are printed too).  Figures depend on the machine and its load.
 """
