@@ -39,7 +39,7 @@ from .config import Geometry, KinematicsConfig, RobotConfig
 #: the margin is <= 0.  A tip is reachable iff every margin is > 0 (strictly:
 #: on a boundary A is infinite).
 CONDITIONS: dict[str, str] = {
-    "l_ins_min": "l_ins <= 0",
+    "l_ins_min": "l_ins <= L_INS_MIN_MM (tip at the RCM)",
     "l_ins_max": "l_ins >= L",
     "E2": "E2: rho2 - l4 >= l1",
     "E2_low": "E2: rho2 - l4 <= 0",
@@ -47,6 +47,12 @@ CONDITIONS: dict[str, str] = {
     "E3": "E3: D >= 2 l2",
 }
 MARGIN_NAMES: tuple[str, ...] = tuple(CONDITIONS)
+
+# Eq. (2) divides by l_ins: within a micrometre of the RCM the closed form and its
+# derivatives lose all precision (A grows like L / l_ins^2), so the scalar and the
+# array paths could disagree about a tip there.  Such a tip is unreachable by
+# definition; the reachable workspace starts some 175 mm deeper.
+L_INS_MIN_MM = 1e-3
 
 # A margin that cannot be evaluated because an earlier condition fails (h when
 # E2 fails, E3 when h fails, everything but l_ins_max when l_ins = 0) is -inf:
@@ -230,7 +236,7 @@ def _stage_q(xp, p: _Params, rho1, abs_h, a, b, D):
 
 def _margin_values(p: _Params, l, c, abs_h, D):
     """The margins in MARGIN_NAMES order (mm, > 0 inside)."""
-    return (l, p.L - l, p.l1 - c, c, p.l3 - abs_h, p.two_l2 - D)
+    return (l - L_INS_MIN_MM, p.L - l, p.l1 - c, c, p.l3 - abs_h, p.two_l2 - D)
 
 
 def _jet(p: _Params, s: _Pose, vx, vy, vz, ax, ay, az):
@@ -328,11 +334,12 @@ class Kinematics:
 
     # ------------------------------------------------------------------ Eq. (2)-(5)
     def rho(self, tip_mm):
-        """Eq. (2)-(3): (rho1_mm, rho2_mm, rho3_rad); needs l_ins > 0."""
+        """Eq. (2)-(3): (rho1_mm, rho2_mm, rho3_rad); needs l_ins > L_INS_MIN_MM."""
         x, y, z = _components(tip_mm, "tip_mm")
         l = _l_ins(_NP, x, y, z)
-        if np.any(l <= 0):
-            self._raise_first(np.stack([x, y, z], axis=-1), l > 0)
+        ok = l > L_INS_MIN_MM
+        if not np.all(ok):
+            self._raise_first(np.stack([x, y, z], axis=-1), ok)
         _, _, _, rho1, rho2, rho3, _, _ = _stage_rho(_NP, self._p, x, y, z, l)
         return rho1, rho2, rho3
 
@@ -519,7 +526,7 @@ class Kinematics:
         """The closed form for one tip with math floats; None if a margin is <= 0."""
         p = self._p
         l = _l_ins(math, x, y, z)
-        if not (0.0 < l < p.L):
+        if not (L_INS_MIN_MM < l < p.L):
             return None
         k, u, w, rho1, rho2, rho3, c, hh = _stage_rho(math, p, x, y, z, l)
         if not (0.0 < c < p.l1 and hh < p.l3_sq):
@@ -533,13 +540,13 @@ class Kinematics:
     def _margins(self, x: float, y: float, z: float) -> tuple[float, ...]:
         p = self._p
         l = _l_ins(math, x, y, z)
-        if not l > 0:
-            return (l, p.L - l) + (UNDEFINED_MARGIN,) * 4
+        if not l > L_INS_MIN_MM:
+            return (l - L_INS_MIN_MM, p.L - l) + (UNDEFINED_MARGIN,) * 4
         _, _, _, _, _, rho3, c, hh = _stage_rho(math, p, x, y, z, l)
         if hh < 0:
-            return (l, p.L - l, p.l1 - c, c) + (UNDEFINED_MARGIN,) * 2
+            return (l - L_INS_MIN_MM, p.L - l, p.l1 - c, c) + (UNDEFINED_MARGIN,) * 2
         if hh > p.l3_sq:
-            return (l, p.L - l, p.l1 - c, c, p.l3 - math.sqrt(hh), UNDEFINED_MARGIN)
+            return (l - L_INS_MIN_MM, p.L - l, p.l1 - c, c, p.l3 - math.sqrt(hh), UNDEFINED_MARGIN)
         abs_h, _, _, _, _, _, D = _stage_abd(math, p, c, hh, rho3)
         return _margin_values(p, l, c, abs_h, D)
 

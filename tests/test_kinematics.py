@@ -16,8 +16,8 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from athena_hil.config import Geometry, load_config
-from athena_hil.kinematics import (CONDITIONS, MARGIN_NAMES, UNDEFINED_MARGIN, FKError, JointState,
-                                   Kinematics, NonFiniteInputError, UnreachableError)
+from athena_hil.kinematics import (CONDITIONS, L_INS_MIN_MM, MARGIN_NAMES, UNDEFINED_MARGIN, FKError,
+                                   JointState, Kinematics, NonFiniteInputError, UnreachableError)
 
 CFG = load_config()
 G = CFG.geometry
@@ -349,8 +349,13 @@ def test_unreachable_e2_low_only():
 
 def test_unreachable_l_ins_min_only():
     m = _only(KIN, np.zeros(3), "l_ins_min")
-    assert m["l_ins_min"] == 0.0 and m["l_ins_max"] == G.L_mm
+    assert m["l_ins_min"] == -L_INS_MIN_MM and m["l_ins_max"] == G.L_mm
     assert all(m[n] == UNDEFINED_MARGIN for n in ("E2", "E2_low", "h", "E3"))
+    # Within L_INS_MIN_MM of the RCM every path agrees: unreachable (no precision left there).
+    tip = np.array([1e-160, 1e-160, 1e-160])
+    assert _only(KIN, tip, "l_ins_min")["l_ins_min"] < 0
+    with pytest.raises(UnreachableError):
+        KIN.joint_state(*tip.tolist(), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
 def test_unreachable_l_ins_max_only():
