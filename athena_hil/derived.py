@@ -6,7 +6,8 @@ from .config import RobotConfig, level_transitions
 
 
 def derived_values(cfg: RobotConfig) -> dict:
-    """Sampling ratios and the planned transition between every pair of levels.
+    """Sampling ratios, the worst-case bus load and the planned transition between every
+    pair of levels.
 
     The plans come from :func:`athena_hil.smoothing.plan_transition`, the same
     function the smoother runs, so this table is what the robot will do.
@@ -17,11 +18,14 @@ def derived_values(cfg: RobotConfig) -> dict:
     channels = [("transitions", "mm", cfg.command.staircase)]
     if cfg.command.twist_enabled:
         channels.append(("twist_transitions", "rad", cfg.command.twist))
+    from drivers.busload import config_bus_load
+
     out = {
         "rate_hz": t.rate_hz,
         "input_rate_hz": 1.0 / t.input_period_s,
         "u_ticks_per_input": t.ticks_per_input,
         "ticks_per_accel": t.ticks_per_accel,
+        "bus_load": config_bus_load(cfg).describe(),
     }
     for key, unit, st in channels:
         rows = []

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import math
+import re
 
 import pytest
 import yaml
@@ -177,6 +178,7 @@ def test_check_config_cli_exit_codes(tmp_path, capsys):
     assert main(["check-config", str(C.DEFAULT_CONFIG_PATH)]) == 0
     out, err = capsys.readouterr()
     assert "u_ticks_per_input: 10" in out and "OK" in err
+    assert re.search(r"bus_load: \d+\.\d% of 1000000 bit/s worst case", out)
 
     data = yaml.safe_load(C.DEFAULT_CONFIG_PATH.read_text())
     data["geometry"]["l1_mm"] = "two hundred"
