@@ -345,6 +345,8 @@ class DrivesConfig:
     state_timeout_s: float
     axes: tuple[AxisDrive, ...]
     velocity_feedback: bool = False             # TPDO2: 0x606C velocity actual
+    master_node_id: int = 0x7E                  # the master's heartbeat is 0x700 + this
+    master_heartbeat_timeout_s: float = 0.3     # 0x1016 consumer time in each drive
 
 
 @dataclass(frozen=True)
@@ -504,7 +506,23 @@ def _parse_drives(root: Section) -> DrivesConfig:
         sec.number("sdo_timeout_s", positive=True),
         sec.number("state_timeout_s", positive=True),
         tuple(axes),
-        sec.boolean("velocity_feedback", default=False))
+        sec.boolean("velocity_feedback", default=False),
+        sec.integer("master_node_id", minimum=1, default=0x7E),
+        sec.number("master_heartbeat_timeout_s", positive=True,
+                   default=3 * sec.number("heartbeat_producer_s", positive=True)))
+    # The drives supervise the master by its heartbeat (0x1016): its node id must be free,
+    # and the consumer time a whole number of ms (0x1016 bits 0..15) above the producer time.
+    if drives.master_node_id > 127 or drives.master_node_id in ids:
+        raise sec.error("master_node_id", drives.master_node_id,
+                        f"a CANopen node id in 1..127 not used by the axes (they use {ids})")
+    timeout_ms = drives.master_heartbeat_timeout_s * 1000
+    if not drives.master_heartbeat_timeout_s > drives.heartbeat_producer_s:
+        raise sec.error("master_heartbeat_timeout_s", drives.master_heartbeat_timeout_s,
+                        f"more than drives.heartbeat_producer_s ({drives.heartbeat_producer_s} s), "
+                        "the master's heartbeat period")
+    if abs(timeout_ms - round(timeout_ms)) > 1e-6 or round(timeout_ms) > 0xFFFF:
+        raise sec.error("master_heartbeat_timeout_s", drives.master_heartbeat_timeout_s,
+                        "a whole number of ms up to 65.535 s (0x1016 consumer time)")
     sec.finish()
     return drives
 

@@ -49,6 +49,12 @@ def feedback_divisor(feedback_period_s: float, setpoint_period_s: float) -> int:
     return max(1, math.ceil(feedback_period_s / setpoint_period_s - 1e-9))
 
 
+def master_heartbeat_every(heartbeat_producer_s: float, setpoint_period_s: float) -> int:
+    """The master sends its heartbeat every m-th cycle: m = round(producer time / t_s), at
+    least 1 (counted in cycles, not wall time, so stepped runs are deterministic)."""
+    return max(1, round(heartbeat_producer_s / setpoint_period_s))
+
+
 @dataclass(frozen=True)
 class BusLoad:
     """Worst-case bus load, with the bits per second of each traffic class."""
@@ -75,7 +81,8 @@ def bus_load(*, setpoint_period_s: float, feedback_period_s: float, n_drives: in
              heartbeat_producer_s: float) -> BusLoad:
     """Worst-case load of the cyclic traffic: per SYNC one RPDO1 per drive (+ RPDO2 with
     velocity feed-forward) and the SYNC; per n-th SYNC one TPDO1 per drive (+ TPDO2 with
-    velocity feedback); and each drive's heartbeat.  SDO and EMCY are not cyclic and
+    velocity feedback); each drive's heartbeat every producer time, and the master's
+    (which the drives supervise, 0x1016) every :func:`master_heartbeat_every` cycles.  SDO and EMCY are not cyclic and
     are left out."""
     t_s = setpoint_period_s
     n = feedback_divisor(feedback_period_s, t_s)
@@ -85,6 +92,8 @@ def bus_load(*, setpoint_period_s: float, feedback_period_s: float, n_drives: in
         "SYNC": bits(SYNC_BYTES) / t_s,
         "TPDO1": n_drives * bits(TPDO1_BYTES) / (n * t_s),
         "heartbeat": n_drives * bits(HEARTBEAT_BYTES) / heartbeat_producer_s,
+        "master heartbeat": bits(HEARTBEAT_BYTES) / (
+            master_heartbeat_every(heartbeat_producer_s, t_s) * t_s),
     }
     if velocity_feedforward:
         per_s["RPDO2"] = n_drives * bits(RPDO2_BYTES) / t_s

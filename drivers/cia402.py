@@ -8,6 +8,13 @@ tick one RPDO1 per drive (controlword u16 + target i32, LE), optional RPDO2
 TPDO1 (statusword u16 + position actual i32) and optional TPDO2 (velocity
 actual 0x606C).
 
+The drives supervise the master: every m-th cycle (m = round(0x1017 / t_s)) the
+master's own heartbeat 0x700 + ``drives.master_node_id`` goes out first, and
+each drive is configured to quick-stop on its own (0x1016 consumer, 0x6007 = 3)
+when it misses it for ``drives.master_heartbeat_timeout_s``: a killed or hung PC,
+a bus-off controller or a cut cable stop the robot without the master's help.
+0x607D holds the joint limits, a backstop in the drive itself.
+
 Reading: during :meth:`CiA402Drives.configure` a notifier thread feeds the
 canopen network (the SDO client needs it); afterwards the master reads the bus
 itself, non-blocking, in :meth:`feedback` and :meth:`poll_events`, so every
@@ -39,6 +46,7 @@ from .base import (CW_DISABLE_VOLTAGE, CW_ENABLE_OPERATION, CW_FAULT_RESET, CW_Q
                    CW_SHUTDOWN, CW_SWITCH_ON, AxisFeedback, DriveError, DriveEvent,
                    DriveEventKind, DriveMonitor, Drives, PowerState, SetpointRefused,
                    axis_scales, describe_statusword, feedback_divisor, power_state)
+from .busload import master_heartbeat_every
 
 logger = logging.getLogger(__name__)
 
@@ -47,6 +55,10 @@ EDS_PATH = Path(__file__).resolve().parent / "eds" / "athena_axis.eds"
 DEVICE_TYPE_CIA402_SERVO = 0x00020192    # 0x1000: profile 402, additional information 2 (servo)
 MODE_CSP = 8
 QUICK_STOP_OPTION_HOLD = 6               # 0x605A: ramp down on 0x6085, stay in QUICK STOP ACTIVE
+# 0x6007 abort connection option code (CiA 402): 0 no action, 1 fault signal, 2 disable
+# voltage command, 3 quick stop command.  3: a drive that loses the master brakes on 0x6085
+# and holds (0x605A = 6) instead of coasting (2) or leaving the stop to its fault reaction (1).
+ABORT_CONNECTION_QUICK_STOP = 3
 COB_SYNC, COB_EMCY, COB_TPDO1, COB_RPDO1 = 0x080, 0x080, 0x180, 0x200
 COB_TPDO2, COB_RPDO2, COB_HEARTBEAT = 0x280, 0x300, 0x700
 COB_INVALID = 0x80000000                 # bit 31 of a PDO COB-ID: PDO not valid
@@ -121,6 +133,8 @@ def sdo_configuration(cfg, axis_index: int) -> list[SdoWrite]:
         raise DriveError(f"drives.heartbeat_producer_s = {d.heartbeat_producer_s} s cannot be "
                          "written to 0x1017, expected a whole number of ms in 1..65535")
     velocity_feedback = getattr(d, "velocity_feedback", False)
+    limits = software_limits_counts(cfg, axis_index)
+    consumer_ms = round(d.master_heartbeat_timeout_s * 1000)
     writes = _pdo_writes(0x1400, 0x1600, COB_RPDO1 + node, (0x60400010, 0x607A0020), 1, True, "RPDO1")
     writes += _pdo_writes(0x1401, 0x1601, COB_RPDO2 + node, (0x60B10020,), 1,
                           d.velocity_feedforward, "RPDO2")
@@ -138,9 +152,28 @@ def sdo_configuration(cfg, axis_index: int) -> list[SdoWrite]:
                  "following error window (counts)"),
         SdoWrite(0x605A, None, QUICK_STOP_OPTION_HOLD, "quick stop option code"),
         SdoWrite(0x6085, None, decel, "quick stop deceleration (counts/s^2)"),
+        SdoWrite(0x607D, 1, limits[0], "software position limit min (counts)"),
+        SdoWrite(0x607D, 2, limits[1], "software position limit max (counts)"),
+        SdoWrite(0x6007, None, ABORT_CONNECTION_QUICK_STOP, "abort connection option code"),
+        # The reaction is set before the consumer is armed; monitoring starts at the master's
+        # first heartbeat (CiA 301), which the enable sequence sends.
+        SdoWrite(0x1016, 1, (d.master_node_id << 16) | consumer_ms,
+                 "consumer heartbeat time (master node << 16 | ms)"),
         SdoWrite(0x1017, None, hb_ms, "producer heartbeat time (ms)"),
     ]
     return writes
+
+
+def software_limits_counts(cfg, axis_index: int) -> tuple[int, int]:
+    """0x607D (min, max) in counts: the joint limits converted as a setpoint is, so every
+    setpoint the master sends is inside them.  A sign -1 axis swaps the ends."""
+    scale = axis_scales(cfg)[axis_index]
+    try:
+        ends = sorted(scale.to_counts(q) for q in scale.limits)
+    except SetpointRefused as exc:
+        raise DriveError(f"limits.joints.position of {scale.axis}: {exc.reason}; cannot be "
+                         "written to 0x607D software position limits") from None
+    return ends[0], ends[1]
 
 
 class CiA402Drives(Drives):
@@ -162,7 +195,7 @@ class CiA402Drives(Drives):
         self.counters = dict.fromkeys(
             ("setpoints_sent", "setpoints_refused", "frames_sent", "frames_received", "sync_sent",
              "tpdo_received", "heartbeats_received", "emcy_received", "unexpected_frames",
-             "send_errors", "error_frames"), 0)
+             "send_errors", "error_frames", "heartbeats_sent"), 0)
         self.unexpected_by_id: dict[int, int] = {}
         self.network = canopen.Network(bus)
         self.nodes = []
@@ -178,6 +211,17 @@ class CiA402Drives(Drives):
         self._rpdo2 = [can.Message(arbitration_id=COB_RPDO2 + s.node_id, data=bytearray(4),
                                    is_extended_id=False) for s in self.scales]
         self._sync = can.Message(arbitration_id=COB_SYNC, data=b"", is_extended_id=False)
+        # The master's own heartbeat, which the drives consume (0x1016): every m-th cycle.
+        d = cfg.drives
+        self.heartbeat_every = master_heartbeat_every(d.heartbeat_producer_s, self.t_s)
+        if not self.heartbeat_every * self.t_s < d.master_heartbeat_timeout_s:
+            raise DriveError(
+                f"drives.master_heartbeat_timeout_s = {d.master_heartbeat_timeout_s} s: the master "
+                f"beats every {self.heartbeat_every} x t_s = {self.heartbeat_every * self.t_s:g} s, "
+                "so the drives would quick-stop between two beats; expected a longer timeout")
+        self._heartbeat = can.Message(arbitration_id=COB_HEARTBEAT + d.master_node_id,
+                                      data=bytes([NMT_OPERATIONAL]), is_extended_id=False)
+        self._since_beat = self.heartbeat_every     # cycles since the last beat: due at once
         self._dispatch = {}
         for i, s in enumerate(self.scales):
             self._dispatch[COB_TPDO1 + s.node_id] = (self._on_tpdo1, i)
@@ -313,6 +357,13 @@ class CiA402Drives(Drives):
         else:
             raise DriveError("enable: the drives did not reach OPERATION ENABLED "
                              f"within {8 * max_syncs} SYNCs")
+        # A beat now and again in the loop's first cycle: the run's start-up between enable()
+        # and the first write() may take up to the drives' consumer time, not that minus a period.
+        try:
+            self._send_heartbeat()
+        except can.CanError as exc:
+            raise DriveError(f"enable: cannot send the master heartbeat on the bus: {exc}") from None
+        self._since_beat = self.heartbeat_every
         self._controlword = CW_ENABLE_OPERATION
         self.monitor.set_expect_enabled(True)
         self.monitor.start_watch(tick)
@@ -358,9 +409,13 @@ class CiA402Drives(Drives):
             self.counters["setpoints_sent"] += 1
 
     def _send_cycle(self, tick: int, controlwords: Sequence[int], pace: bool = False) -> bool:
-        """RPDO1 (+RPDO2) per drive, then SYNC; no SYNC if any frame fails.  True if all went.
-        ``pace``: wait for the drives' answer (enable sequence)."""
+        """The master heartbeat when due, RPDO1 (+RPDO2) per drive, then SYNC; no SYNC if any
+        frame fails.  True if all went.  ``pace``: wait for the drives' answer (enable sequence)."""
+        beat = self._since_beat >= self.heartbeat_every
+        self._since_beat += 1
         try:
+            if beat:
+                self._send_heartbeat()
             for msg, cw, target in zip(self._rpdo1, controlwords, self._targets_counts):
                 _RPDO1.pack_into(msg.data, 0, cw, target)
                 self.bus.send(msg)
@@ -381,8 +436,19 @@ class CiA402Drives(Drives):
         self._after_sync(tick, pace)
         return True
 
+    def _send_heartbeat(self) -> None:
+        """The master's heartbeat (NMT OPERATIONAL), now; raises can.CanError."""
+        self.bus.send(self._heartbeat)
+        self._since_beat = 0
+        self.counters["heartbeats_sent"] += 1
+        self.counters["frames_sent"] += 1
+
     def _send_sync_only(self, tick: int) -> None:
+        beat = self._since_beat >= self.heartbeat_every
+        self._since_beat += 1
         try:
+            if beat:
+                self._send_heartbeat()
             self.sync_tick = tick
             self.bus.send(self._sync)
         except can.CanError as exc:

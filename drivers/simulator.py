@@ -46,10 +46,13 @@ EMCY_FOLLOWING_ERROR = DriveMonitor.EMCY_FOLLOWING_ERROR
 EMCY_POSITION_LIMIT = DriveMonitor.EMCY_POSITION_LIMIT
 EMCY_PDO_LENGTH = 0x8210            # CiA 301: PDO not processed due to length error
 EMCY_PARAMETER = 0x6320             # CiA 301: parameter error
+EMCY_HEARTBEAT = 0x8130             # CiA 301: life guard error or heartbeat error
+ERROR_REGISTER_COMMUNICATION = 0x11  # error register: generic (bit 0) + communication (bit 4)
 ABORT_CANNOT_STORE = 0x08000020
 ABORT_VALUE_RANGE = 0x06090030
 ABORT_NOT_MAPPABLE = 0x06040041
-POSITION_LIMIT_MARGIN = 0.02        # drive limits = joint limits widened by 2 % of the range
+POSITION_LIMIT_MARGIN = 0.02        # hardware limits (fault) = joint limits widened by 2 % of the range
+SYNC_LOSS_PERIODS = 3               # no SYNC for this many periods: the drive runs its cycle itself
 SW_INTERNAL_LIMIT = 1 << 11
 SW_FOLLOWS_COMMAND = 1 << 12        # CSP: drive follows the command value
 SW_REMOTE = 1 << 9
@@ -151,6 +154,19 @@ class _SyncClockedNmt(NmtSlave):
             self._on_change(old, self._state)
 
 
+class _SimNetwork(canopen.Network):
+    """The simulator's canopen network: sends nothing while the simulator is silent
+    (``bus_silence``), whichever part of canopen sends (SDO server, EMCY producer)."""
+
+    def __init__(self, bus: can.BusABC, muted: Callable[[], bool]):
+        super().__init__(bus)
+        self._muted = muted
+
+    def send_message(self, can_id: int, data: bytes, remote: bool = False) -> None:
+        if not self._muted():
+            super().send_message(can_id, data, remote)
+
+
 class _SimNode(canopen.LocalNode):
     def __init__(self, node_id: int, od, on_nmt_change: Callable[[int, int], None]):
         super().__init__(node_id, od)
@@ -188,7 +204,11 @@ class SimulatedAxisDrive:
         margin = POSITION_LIMIT_MARGIN * (hi - lo)
         ends = sorted(scale.sign * q * scale.counts_per_unit + scale.offset_counts
                       for q in (lo - margin, hi + margin))
-        self.limit_counts = (ends[0], ends[1])
+        # Position actual outside these faults the drive (EMCY 0x8612), a limit switch of sorts;
+        # targets are limited to 0x607D (software limits, from the master) well before.
+        self.hardware_limit_counts = (ends[0], ends[1])
+        self.software_limit_counts = (float(INT32_MIN), float(INT32_MAX))
+        self.target_limited = False
         self.position = float(scale.sign * initial_q * scale.counts_per_unit + scale.offset_counts)
         self.velocity = 0.0
         self.state = PowerState.SWITCH_ON_DISABLED
@@ -206,6 +226,13 @@ class SimulatedAxisDrive:
         self.rpdos: dict[int, _Pdo] = {}
         self.tpdos: list[_Pdo] = []
         self.heartbeat_every = 0
+        # Supervision of the master (0x1016 consumer, 0x6007 reaction).
+        self.consumer_cob: int | None = None     # 0x700 + the producer's node id; None: off
+        self.consumer_time_s = 0.0
+        self.abort_option = 1
+        self.master_seen_s: float | None = None  # monitoring starts at the first heartbeat
+        self.master_lost = False
+        self.connection_stop = False             # quick stop by connection loss: latched
         # Injected faults.
         self.stalled = self.heartbeat_stopped = self.tpdo_stopped = self.rpdo_dropped = False
         self.tpdo_delay = 0
@@ -239,6 +266,11 @@ class SimulatedAxisDrive:
                 raise SdoAbortedError(ABORT_NOT_MAPPABLE)
         if index == 0x60C2 and subindex == 1 and value == 0:
             raise SdoAbortedError(ABORT_VALUE_RANGE)
+        if index == 0x6007 and not 0 <= value <= 3:
+            raise SdoAbortedError(ABORT_VALUE_RANGE)    # no manufacturer-specific codes here
+        if index == 0x1016 and subindex == 1 and value & 0xFFFF and (
+                value >> 24 or not 1 <= (value >> 16) & 0xFF <= 127):
+            raise SdoAbortedError(ABORT_VALUE_RANGE)    # reserved bits set or no such node
 
     def _od(self, index: int, subindex: int | None = None) -> int:
         obj = self.node.sdo[index]
@@ -270,6 +302,12 @@ class SimulatedAxisDrive:
         self.quick_stop_decel = float(self._od(0x6085)) or self.a_max
         hb_ms = self.node.nmt.heartbeat_time_ms or self._od(0x1017)
         self.heartbeat_every = max(1, round(hb_ms / 1000 / self.period_s)) if hb_ms else 0
+        self.software_limit_counts = (float(self._od(0x607D, 1)), float(self._od(0x607D, 2)))
+        self.abort_option = self._od(0x6007)
+        consumer = self._od(0x1016, 1)
+        self.consumer_cob = COB_HEARTBEAT + ((consumer >> 16) & 0x7F) if consumer & 0xFFFF else None
+        self.consumer_time_s = (consumer & 0xFFFF) / 1000
+        self.master_seen_s, self.master_lost = None, False
         self.rpdos = {p.cob_id: p for p in map(self._pdo, _RPDO_COMM) if p}
         self.tpdos = [p for p in map(self._pdo, _TPDO_COMM) if p]
         self.sim.routes_changed()
@@ -279,7 +317,7 @@ class SimulatedAxisDrive:
         sw = _STATUSWORD.get(self.state, 0)
         if self.following_bit:
             sw |= SW_FOLLOWING_ERROR
-        if self.limit_bit:
+        if self.limit_bit or self.target_limited:
             sw |= SW_INTERNAL_LIMIT
         return sw
 
@@ -303,7 +341,7 @@ class SimulatedAxisDrive:
         if operational:
             # Synchronous RPDOs act on SYNC: latch what arrived since the last one.
             self._step_state(self.rx[0x6040])
-            self.previous_target, self.target = self.target, float(self.rx[0x607A])
+            self.previous_target, self.target = self.target, self._limited_target(self.rx[0x607A])
             self.velocity_offset = float(self.rx[0x60B1])
             self._step_motor()
             self._check_limits()
@@ -323,6 +361,56 @@ class SimulatedAxisDrive:
         if self.heartbeat_every and not self.heartbeat_stopped and sync_count % self.heartbeat_every == 0:
             self.sim.send(COB_HEARTBEAT + self.node_id, bytes([self.node.nmt._state]))
 
+    def _limited_target(self, counts: int) -> float:
+        """The target limited to 0x607D, with statusword bit 11 (internal limit active) while
+        it is.  A drive already beyond a limit is held where it is, not pulled to the limit."""
+        lo, hi = self.software_limit_counts
+        self.target_limited = not lo <= counts <= hi
+        if not self.target_limited:
+            return float(counts)
+        return max(min(lo, self.position), min(max(hi, self.position), float(counts)))
+
+    def free_cycle(self) -> None:
+        """One interpolation cycle on the drive's own clock, when the SYNC is lost: the last
+        target is held (no new RPDO is latched, no TPDO is sent), the motor and the limits run."""
+        if self.node.nmt._state != 5:
+            return
+        self.previous_target = self.target
+        self.velocity_offset = 0.0
+        self._step_motor()
+        self._check_limits()
+
+    # ------------------------------------------------------------------ supervision of the master
+    def on_master_heartbeat(self, now_s: float) -> None:
+        self.master_seen_s = now_s
+        self.master_lost = False
+
+    def supervise(self, now_s: float) -> None:
+        """Heartbeat consumer (0x1016): no master heartbeat for longer than the consumer
+        time -> EMCY 0x8130 and the 0x6007 reaction, once per episode."""
+        if (self.consumer_cob is None or self.master_seen_s is None or self.master_lost
+                or not now_s - self.master_seen_s > self.consumer_time_s + 1e-9):
+            return
+        self.master_lost = True
+        self.connection_lost()
+
+    def connection_lost(self) -> None:
+        """The 0x6007 abort connection reaction: 0 none, 1 fault, 2 disable voltage, 3 quick stop."""
+        option, S = self.abort_option, PowerState
+        if option == 1:
+            self.fault(EMCY_HEARTBEAT)
+            return
+        self.node.emcy.send(EMCY_HEARTBEAT, ERROR_REGISTER_COMMUNICATION)
+        if self.state is S.FAULT or option == 0:
+            return
+        if option == 2 or self.state in (S.READY_TO_SWITCH_ON, S.SWITCHED_ON):
+            self.state = S.SWITCH_ON_DISABLED        # what the disable voltage / quick stop command does there
+        elif self.state in (S.OPERATION_ENABLED, S.QUICK_STOP_ACTIVE):
+            self.state = S.QUICK_STOP_ACTIVE
+            # Latched: a master whose heartbeat was lost does not re-enable the drive with a
+            # stale 0x0F (transition 16); only disable voltage and a new enable sequence do.
+            self.connection_stop = True
+
     # ------------------------------------------------------------------ CiA 402
     def _step_state(self, cw: int) -> None:
         rising_reset = cw & 0x80 and not self.controlword & 0x80
@@ -331,11 +419,13 @@ class SimulatedAxisDrive:
         if s is S.FAULT:
             if rising_reset:
                 self.state = S.SWITCH_ON_DISABLED
+                self.connection_stop = False
                 self.following_bit = self.limit_bit = False
                 self.error_code = 0
                 self.node.emcy.reset()
             return
         if not cw & 0x02:                                   # disable voltage
+            self.connection_stop = False
             if s is not S.SWITCH_ON_DISABLED:
                 self.state = S.SWITCH_ON_DISABLED
         elif not cw & 0x04:                                 # quick stop
@@ -352,7 +442,8 @@ class SimulatedAxisDrive:
             if s in (S.READY_TO_SWITCH_ON, S.OPERATION_ENABLED):
                 self.state = S.SWITCHED_ON
         else:                                               # enable operation
-            if s is S.SWITCHED_ON or (s is S.QUICK_STOP_ACTIVE and 5 <= self.quick_stop_option <= 8):
+            if s is S.SWITCHED_ON or (s is S.QUICK_STOP_ACTIVE and 5 <= self.quick_stop_option <= 8
+                                      and not self.connection_stop):
                 self.state = S.OPERATION_ENABLED
             elif s is S.READY_TO_SWITCH_ON:
                 self.state = S.SWITCHED_ON
@@ -388,7 +479,7 @@ class SimulatedAxisDrive:
         if abs(self.target - self.position) > self.window_counts:
             self.following_bit = True
             self.fault(EMCY_FOLLOWING_ERROR)
-        elif not self.limit_counts[0] <= self.position <= self.limit_counts[1]:
+        elif not self.hardware_limit_counts[0] <= self.position <= self.hardware_limit_counts[1]:
             self.fault_position_limit()
 
     def fault_position_limit(self) -> None:
@@ -440,7 +531,8 @@ class DriveSimulator:
             initial_q = [(lo + hi) / 2 for lo, hi in cfg.limits.joints.position]
         if len(initial_q) != len(scales):
             raise ValueError(f"initial_q: expected {len(scales)} positions, got {len(initial_q)}")
-        self.network = canopen.Network(bus)
+        self.silent = False
+        self.network = _SimNetwork(bus, lambda: self.silent)
         sim = cfg.simulator
         self.drives = [SimulatedAxisDrive(self, s, max_velocity=sim.max_velocity[i],
                                           max_acceleration=sim.max_acceleration[i],
@@ -455,8 +547,14 @@ class DriveSimulator:
         self.pending_faults: list[FaultSpec] = []
         self.applied_faults: list[tuple[int, FaultSpec]] = []    # (tick, spec)
         self.sync_count = 0
-        self.silent = False
         self.frames_sent = 0
+        # The drives' own clock (s): stepped, one period per service() (= per SYNC the master
+        # sends); real time, the wall clock.  Heartbeat consumers and SYNC loss run on it.
+        self.now_s = 0.0
+        self._periods = 0
+        self._last_sync_s: float | None = None
+        self._last_cycle_s = 0.0
+        self._consumers: dict[int, list[SimulatedAxisDrive]] = {}
         self._lock = threading.Lock()
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -472,10 +570,13 @@ class DriveSimulator:
         if spec.kind in MASTER_BUS_FAULTS and self.master_bus is None:
             raise ValueError(f"fault {spec.kind} acts on the master's CAN adapter: only with the "
                              "in-process simulator of athena-hil run --sim")
+        master = self.cfg.drives.master_node_id
         if spec.kind == "foreign_frames" and not (
-                1 <= int(spec.value) <= 127 and int(spec.value) not in self._by_node):
+                1 <= int(spec.value) <= 127 and int(spec.value) not in self._by_node
+                and int(spec.value) != master):
             raise ValueError(f"fault foreign_frames: node {spec.value!r}, expected a node id in "
-                             f"1..127 that is not a drive (drives: {sorted(self._by_node)})")
+                             f"1..127 that is neither a drive (drives: {sorted(self._by_node)}) "
+                             f"nor the master ({master})")
         if spec.kind == "sdo_refuse":
             for d in self.drives:
                 if spec.applies_to(d.node_id):
@@ -492,6 +593,10 @@ class DriveSimulator:
 
     def routes_changed(self) -> None:
         self._rpdo_routes = {cob: (d, p) for d in self.drives for cob, p in d.rpdos.items()}
+        self._consumers = {}
+        for d in self.drives:
+            if d.consumer_cob is not None:
+                self._consumers.setdefault(d.consumer_cob, []).append(d)
 
     def send(self, cob_id: int, data: bytes) -> None:
         self.network.send_message(cob_id, data)
@@ -507,6 +612,10 @@ class DriveSimulator:
             self._on_sync(tick)
         elif cob in self._canopen_ids:
             self.network.notify(cob, msg.data, msg.timestamp)
+        elif cob in self._consumers:
+            if msg.dlc == 1:            # a heartbeat of any NMT state keeps the consumer alive
+                for d in self._consumers[cob]:
+                    d.on_master_heartbeat(self.now_s)
         else:
             route = self._rpdo_routes.get(cob)
             if route is not None:
@@ -516,6 +625,7 @@ class DriveSimulator:
         if tick is None:
             tick = self.tick_source() if self.tick_source is not None else self.sync_count
         self.sync_count += 1
+        self._last_sync_s = self._last_cycle_s = self.now_s
         if self.pending_faults:
             due = [f for f in self.pending_faults if tick >= f.at_tick]
             for spec in due:
@@ -542,25 +652,53 @@ class DriveSimulator:
             self.send(0x600 + n, b"\x40\x41\x60\x00\x00\x00\x00\x00")
 
     def service(self, tick: int) -> None:
-        """Stepped mode: process every frame received so far, SYNCs stamped with ``tick``."""
+        """Stepped mode: one period passes; process every frame received so far, SYNCs
+        stamped with ``tick``, then the drives' own clock work (see :meth:`advance`)."""
         with self._lock:
+            self._periods += 1
+            self.now_s = self._periods * self.t_s
             recv = self.bus.recv
             while (msg := recv(0)) is not None:
                 self.handle(msg, tick)
+            self.advance()
 
-    def _serve(self, stop: threading.Event) -> None:
+    def advance(self) -> None:
+        """What the drives do on their own clock at ``now_s`` (frames already processed):
+        the heartbeat consumers, and, once the SYNC is lost for SYNC_LOSS_PERIODS, one
+        interpolation cycle per period holding the last target (a quick stop then ramps down)."""
+        for d in self.drives:
+            d.supervise(self.now_s)
+        if (self._last_sync_s is None
+                or not self.now_s - self._last_sync_s > (SYNC_LOSS_PERIODS - 0.5) * self.t_s):
+            return
+        cycles = int((self.now_s - self._last_cycle_s) / self.t_s + 1e-6)
+        for _ in range(cycles):
+            for d in self.drives:
+                d.free_cycle()
+        self._last_cycle_s += cycles * self.t_s
+
+    def _serve(self, stop: threading.Event, wall_clock: bool = True) -> None:
+        # Every queued frame first (a late consumer check must not miss a queued heartbeat),
+        # then the drives' own clock.  ``wall_clock`` False: the SDO phase of a stepped run,
+        # whose clock is service() alone.
+        recv = self.bus.recv
         while not stop.is_set():
-            msg = self.bus.recv(0.005)
-            if msg is not None:
-                with self._lock:
+            msg = recv(0.005)
+            with self._lock:
+                if wall_clock:
+                    self.now_s = time.monotonic()
+                while msg is not None:
                     self.handle(msg)
+                    msg = recv(0)
+                if wall_clock:
+                    self.advance()
 
     @contextlib.contextmanager
     def serve_in_background(self) -> Iterator[None]:
         """Process frames in a thread while the context is open (the master's SDO phase)."""
         stop = threading.Event()
-        thread = threading.Thread(target=self._serve, args=(stop,), name="drive-simulator-sdo",
-                                  daemon=True)
+        thread = threading.Thread(target=self._serve, args=(stop, False),
+                                  name="drive-simulator-sdo", daemon=True)
         thread.start()
         try:
             yield

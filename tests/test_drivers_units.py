@@ -75,18 +75,19 @@ def test_feedback_divisor(fb, t_s, n):
 
 def test_seed_config_bus_load():
     load = config_bus_load(CFG)
-    # Per 10 ms: 4 RPDO1 (115) + SYNC (55) + 4 TPDO1 (115) = 975 bits; heartbeats 4 x 65 bits / 0.1 s.
+    # Per 10 ms: 4 RPDO1 (115) + SYNC (55) + 4 TPDO1 (115) = 975 bits; heartbeats of the
+    # 4 drives and the master: 5 x 65 bits / 0.1 s.
     assert load.feedback_divisor == 1
-    assert load.total_bits_per_s == pytest.approx(975 / 0.01 + 4 * 65 / 0.1)
-    assert load.fraction == pytest.approx(0.1001)
+    assert load.total_bits_per_s == pytest.approx(975 / 0.01 + 5 * 65 / 0.1)
+    assert load.fraction == pytest.approx(0.10075)
 
 
 def test_1khz_fits_only_with_feedback_every_second_sync():
     cfg = CFG.with_rate(1000.0)        # feedback_period_s 0.002 -> n = 2
     load = config_bus_load(cfg)
-    # Per 1 ms: 4 x 115 + 55 + (4 x 115) / 2 = 745 bits; + 2600 bit/s of heartbeats.
+    # Per 1 ms: 4 x 115 + 55 + (4 x 115) / 2 = 745 bits; + 5 x 650 bit/s of heartbeats.
     assert load.feedback_divisor == 2
-    assert load.fraction == pytest.approx((745_000 + 2600) / 1e6)
+    assert load.fraction == pytest.approx((745_000 + 3250) / 1e6)
     assert any("bus:" in w and "74.8%" in w for w in cfg.warnings)
     every_sync = dataclasses.replace(CFG, drives=dataclasses.replace(CFG.drives, feedback_period_s=0.001))
     with pytest.raises(ConfigError, match=r"key 'bus.bitrate.*97.8%.*at most 80%"):

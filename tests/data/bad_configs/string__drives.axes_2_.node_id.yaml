@@ -46,6 +46,8 @@ loop:
 drives:
   feedback_period_s: 0.002
   heartbeat_producer_s: 0.1
+  master_node_id: 126
+  master_heartbeat_timeout_s: 0.3
   following_error_window: [1.0, 1.0, 0.02, 0.05]
   velocity_feedforward: false
   velocity_feedback: false

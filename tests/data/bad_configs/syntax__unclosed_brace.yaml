@@ -1,4 +1,4 @@
-# expect: line 89, column 7 | a flow mapping
+# expect: line 91, column 7 | a flow mapping
 # ATHENA parallel robot for pancreatic MIS: the robot as the bridge sees it.
 #
 # Defaults are the seed paper's case study (Section 4). Every key carries its
@@ -79,7 +79,9 @@ loop:
 
 drives:
   feedback_period_s: 0.002     # TPDOs come every n-th SYNC, n = ceil(this / t_s)
-  heartbeat_producer_s: 0.1    # 0x1017
+  heartbeat_producer_s: 0.1    # 0x1017, and the master's own heartbeat period
+  master_node_id: 0x7E         # master heartbeat 0x700 + id (0x77E); not an axis node id
+  master_heartbeat_timeout_s: 0.3   # 0x1016: a drive quick-stops (0x6007 = 3) without it
   following_error_window: [1.0, 1.0, 0.02, 0.05]   # 0x6065, in axis units (mm, mm, rad, rad)
   velocity_feedforward: false  # RPDO2: 0x60B1 from Q-dot
   velocity_feedback: false     # TPDO2: 0x606C velocity actual with the feedback
