@@ -381,10 +381,13 @@ class Smoother:
         is used only with the q4 channel."""
         axes = getattr(commands, "axes", commands)
         for smoother, cmd in zip(self._all, axes):
-            if isinstance(cmd, tuple):
-                smoother.set_target(cmd[0], cmd[1])
-            else:
-                smoother.set_target(cmd.v, cmd.a_max)
+            v = cmd[0] if isinstance(cmd, tuple) else cmd.v
+            # The target an axis already has needs no call: set_target would return at once
+            # (a stored target is 0.0 or at least V_REST, so a rest command matches only 0.0).
+            # NaN compares unequal to everything, so it always reaches set_target's check.
+            t = smoother.target
+            if v != t and not (abs(v) < V_REST and t == 0.0):
+                smoother.set_target(v, cmd[1] if isinstance(cmd, tuple) else cmd.a_max)
         self._idle = False
 
     def set_axis_target(self, index: int, v_target: float, a_max: float) -> None:
