@@ -221,7 +221,7 @@ class CiA402Drives(Drives):
                 "so the drives would quick-stop between two beats; expected a longer timeout")
         self._heartbeat = can.Message(arbitration_id=COB_HEARTBEAT + d.master_node_id,
                                       data=bytes([NMT_OPERATIONAL]), is_extended_id=False)
-        self._since_beat = self.heartbeat_every     # cycles since the last beat: due at once
+        self._since_beat = self.heartbeat_every - 1  # cycles since the last beat: due at once
         self._dispatch = {}
         for i, s in enumerate(self.scales):
             self._dispatch[COB_TPDO1 + s.node_id] = (self._on_tpdo1, i)
@@ -363,7 +363,7 @@ class CiA402Drives(Drives):
             self._send_heartbeat()
         except can.CanError as exc:
             raise DriveError(f"enable: cannot send the master heartbeat on the bus: {exc}") from None
-        self._since_beat = self.heartbeat_every
+        self._since_beat = self.heartbeat_every - 1
         self._controlword = CW_ENABLE_OPERATION
         self.monitor.set_expect_enabled(True)
         self.monitor.start_watch(tick)
@@ -411,8 +411,7 @@ class CiA402Drives(Drives):
     def _send_cycle(self, tick: int, controlwords: Sequence[int], pace: bool = False) -> bool:
         """The master heartbeat when due, RPDO1 (+RPDO2) per drive, then SYNC; no SYNC if any
         frame fails.  True if all went.  ``pace``: wait for the drives' answer (enable sequence)."""
-        beat = self._since_beat >= self.heartbeat_every
-        self._since_beat += 1
+        beat = self._beat_due()
         try:
             if beat:
                 self._send_heartbeat()
@@ -436,6 +435,12 @@ class CiA402Drives(Drives):
         self._after_sync(tick, pace)
         return True
 
+    def _beat_due(self) -> bool:
+        """Count this cycle; True when it carries the master heartbeat (every m-th cycle; a
+        beat that failed to send is due again in the next cycle)."""
+        self._since_beat += 1
+        return self._since_beat >= self.heartbeat_every
+
     def _send_heartbeat(self) -> None:
         """The master's heartbeat (NMT OPERATIONAL), now; raises can.CanError."""
         self.bus.send(self._heartbeat)
@@ -444,8 +449,7 @@ class CiA402Drives(Drives):
         self.counters["frames_sent"] += 1
 
     def _send_sync_only(self, tick: int) -> None:
-        beat = self._since_beat >= self.heartbeat_every
-        self._since_beat += 1
+        beat = self._beat_due()
         try:
             if beat:
                 self._send_heartbeat()

@@ -6,9 +6,17 @@ of it: SYNC, RPDO and TPDO handling (honouring the PDO mapping the master wrote)
 the CiA 402 power state machine, the CSP motor model, heartbeat production and
 fault injection.
 
-The simulator's clock is the SYNC: the motor advances exactly one interpolation
+The drives' cycle runs on the SYNC: the motor advances exactly one interpolation
 period (0x60C2) per SYNC, heartbeats go out every round(0x1017 / period) SYNCs
 and faults start at the SYNC of a tick.  So a run is the same run to run.
+
+The drives supervise the master as configured: heartbeat consumer 0x1016 with
+the 0x6007 reaction (EMCY 0x8130, then e.g. a latched quick stop), and targets
+limited to 0x607D (statusword bit 11).  That runs on the drives' own clock: one
+period per :meth:`DriveSimulator.service` stepped (i.e. per SYNC the master
+sends), the wall clock in real time, so a master that died, SYNC and all, is
+still noticed; without SYNC for SYNC_LOSS_PERIODS the cycle runs on that clock,
+holding the last target.
 
 Three ways to run it:
 
