@@ -400,9 +400,10 @@ class Smoother:
         x, y, z = self.axes
         if self._idle and not (x._ticks or y._ticks or z._ticks or self.q4._ticks):
             return self._out
-        px, vx, ax = x.step()
-        py, vy, ay = y.step()
-        pz, vz, az = z.step()
+        # An axis at rest (no plan, v = 0) steps to itself: its step is not called.
+        px, vx, ax = x.step() if x._ticks or x.v != 0.0 else (x.p, 0.0, 0.0)
+        py, vy, ay = y.step() if y._ticks or y.v != 0.0 else (y.p, 0.0, 0.0)
+        pz, vz, az = z.step() if z._ticks or z.v != 0.0 else (z.p, 0.0, 0.0)
         if self.q4_channel:
             q4 = self.q4
             p4, v4, a4 = q4.step()
