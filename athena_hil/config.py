@@ -508,8 +508,8 @@ def _parse_drives(root: Section) -> DrivesConfig:
         tuple(axes),
         sec.boolean("velocity_feedback", default=False),
         sec.integer("master_node_id", minimum=1, default=0x7E),
-        sec.number("master_heartbeat_timeout_s", positive=True,
-                   default=3 * sec.number("heartbeat_producer_s", positive=True)))
+        sec.number("master_heartbeat_timeout_s", positive=True,    # default: 3 beats, in ms
+                   default=round(3000 * sec.number("heartbeat_producer_s", positive=True)) / 1000))
     # The drives supervise the master by its heartbeat (0x1016): its node id must be free,
     # and the consumer time a whole number of ms (0x1016 bits 0..15) above the producer time.
     if drives.master_node_id > 127 or drives.master_node_id in ids:
