@@ -766,13 +766,17 @@ class Watchdog:
             self._latch(tick, StopKind.QUICK, "unreachable",
                         str(error) if error is not None else "no joint state for this setpoint")
             return self._joint_decision(False)
-        values = tuple(out[:12]) + tuple(getattr(joint_state, f) for f in _JOINT_FIELDS)
-        if not math.isfinite(sum(values)):
+        js = joint_state
+        # One sum is NaN/inf if any value is (the values only built for the message).
+        if not math.isfinite(out[0] + out[1] + out[2] + out[3] + out[4] + out[5] + out[6] + out[7]
+                             + out[8] + out[9] + out[10] + out[11] + js.q1_mm + js.q2_mm + js.q3_rad
+                             + js.dq1_mm_s + js.dq2_mm_s + js.dq3_rad_s + js.ddq1_mm_s2
+                             + js.ddq2_mm_s2 + js.ddq3_rad_s2 + js.det_A + js.det_A_normalised):
+            values = tuple(out[:12]) + tuple(getattr(js, f) for f in _JOINT_FIELDS)
             bad = [f"{n} = {v!r}" for n, v in zip(_OUTPUT_FIELDS + _JOINT_FIELDS, values)
                    if not math.isfinite(v)]
             self._latch(tick, StopKind.QUICK, "non_finite", "setpoint " + ", ".join(bad))
             return self._joint_decision(False)
-        js = joint_state
         q = (js.q1_mm, js.q2_mm, js.q3_rad, out[9])
         for k in range(4):
             lo, hi = self._qlim[k]
