@@ -861,17 +861,25 @@ def case_det_flip() -> Case:
                 "det_sign_change at the first such setpoint; controlled stop, at rest within dt", run)
 
 
+def singularity_approach(kin, tip_mm, q3_row_length_mm: float):
+    """A full-deflection direction along the axis that lowers |det A| fastest at ``tip_mm``,
+    and det_warn/det_stop moved up to just below the normalised |det A| there (the seed's
+    neighbourhood is far from any singularity, so the thresholds come to it instead)."""
+    h = 1.0
+    grad = [(abs(kin.det_a([*tip_mm[:i], tip_mm[i] + h, *tip_mm[i + 1:]]))
+             - abs(kin.det_a([*tip_mm[:i], tip_mm[i] - h, *tip_mm[i + 1:]]))) / (2 * h)
+            for i in range(3)]
+    i = max(range(3), key=lambda j: abs(grad[j]))
+    direction = [0.0, 0.0, 0.0]
+    direction[i] = -math.copysign(1.0, grad[i])
+    det0 = float(abs(kin.det_a(tip_mm)) * q3_row_length_mm)
+    return direction, round(det0 - 0.01, 4), round(det0 - 0.02, 4)
+
+
 def case_singularity() -> Case:
     def run(ctx: Context, work: Path, row: MatrixRow) -> None:
-        kin, x0 = ctx.kin, ctx.x0
-        h = 1.0
-        grad = [(abs(kin.det_a([*x0[:i], x0[i] + h, *x0[i + 1:]]))
-                 - abs(kin.det_a([*x0[:i], x0[i] - h, *x0[i + 1:]]))) / (2 * h) for i in range(3)]
-        i = max(range(3), key=lambda j: abs(grad[j]))
-        direction = [0.0, 0.0, 0.0]
-        direction[i] = -math.copysign(1.0, grad[i])
-        det0 = float(abs(kin.det_a(x0)) * ctx.cfg.kinematics.q3_row_length_mm)
-        warn, stop = round(det0 - 0.01, 4), round(det0 - 0.02, 4)
+        direction, warn, stop = singularity_approach(ctx.kin, ctx.x0,
+                                                     ctx.cfg.kinematics.q3_row_length_mm)
         cfg = ctx.write_config(work / "robot.yaml",
                                lambda d: d["watchdog"].update(det_warn=warn, det_stop=stop))
         scen = ctx.write_scenario(work / "sing.yaml", [(0.1, direction)], 6.0)

@@ -20,12 +20,12 @@ import time
 from pathlib import Path
 
 from . import config as config_mod
-from .config import ConfigError, RobotConfig
+from .config import RobotConfig
 from .inputs import INPUT_KINDS, InputError, InputSource, make_input
 from .kinematics import FKError, Kinematics
 from .realtime import apply_realtime, restore_gc
 from .recorder import Recorder, RecorderError, prepare_run_dir
-from .scenario import ScenarioError, load_scenario
+from .scenario import ScenarioError
 from .timebase import FixedRateScheduler, MonotonicClock, SteppedClock
 
 LOOP_FAULT_KINDS = ("overrun",)

@@ -3,8 +3,6 @@ python-can's virtual bus (stepped clock unless stated), files read back."""
 
 from __future__ import annotations
 
-import json
-import math
 import os
 import signal
 import struct
@@ -17,10 +15,11 @@ import can
 import pytest
 
 from athena_hil import config as C
+from athena_hil.cli import main
+from athena_hil.faultmatrix import singularity_approach
 from athena_hil.kinematics import Kinematics
 from athena_hil.loop import TRAJECTORY
 from drivers.base import axis_scales
-from athena_hil.cli import main
 from tests.e2e_helpers import column, rows, run_sim, summary, write_config, write_scenario
 
 CFG = C.load_config()
@@ -168,25 +167,17 @@ def test_full_deflection_into_a_boundary_stays_inside_and_ends_at_rest(tmp_path,
 
 
 def test_singularity_approach_stops_before_det_stop(tmp_path):
-    # Thresholds moved up to the seed's neighbourhood (|det_n| ~ 0.31 at X0), so that a
-    # push along the direction that lowers |det A| meets them inside the workspace.
-    tip0 = CFG.initial_tip_mm
-    h = 1.0
-    grad = [(abs(KIN.det_a([*tip0[:i], tip0[i] + h, *tip0[i + 1:]]))
-             - abs(KIN.det_a([*tip0[:i], tip0[i] - h, *tip0[i + 1:]]))) / (2 * h) for i in range(3)]
-    i = max(range(3), key=lambda j: abs(grad[j]))
-    direction = [0.0, 0.0, 0.0]
-    direction[i] = -math.copysign(1.0, grad[i])
-    det0 = float(abs(KIN.det_a(tip0)) * CFG.kinematics.q3_row_length_mm)
+    direction, warn, stop = singularity_approach(KIN, CFG.initial_tip_mm,
+                                                 CFG.kinematics.q3_row_length_mm)
     cfg_path = write_config(tmp_path / "robot.yaml", lambda d: d["watchdog"].update(
-        det_warn=round(det0 - 0.01, 4), det_stop=round(det0 - 0.02, 4)))
+        det_warn=warn, det_stop=stop))
     scen = write_scenario(tmp_path / "sing.yaml", [(0.1, direction)], duration_s=6.0)
     out = tmp_path / "run"
     assert run_sim(out, "--config", str(cfg_path), "--scenario", str(scen)) == 0
     s = summary(out)
     traj = rows(out / "trajectory.csv")
     det_n = [abs(x) for x in column(traj, "det_A_normalised")]
-    assert min(det_n) >= det0 - 0.02           # never below det_stop
+    assert min(det_n) >= stop                  # never below det_stop
     assert s["max_abs_accel_mm_s2"] <= A_MAX + 1e-9
     assert any("det" in e["detail"] for e in s["watchdog_events"])
 

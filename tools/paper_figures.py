@@ -116,7 +116,7 @@ def summary(rows: list[dict]) -> list[str]:
         f"{last['z_mm'] - first['z_mm']:+.6f} mm)",
         "peak |a|: " + ", ".join(f"{k[1]} {peak(k):.4f}" for k in ("ax_mm_s2", "ay_mm_s2", "az_mm_s2"))
         + " mm/s^2",
-        f"peak |v|: " + ", ".join(f"{k[1]} {peak(k):.4f}" for k in ("vx_mm_s", "vy_mm_s", "vz_mm_s"))
+        "peak |v|: " + ", ".join(f"{k[1]} {peak(k):.4f}" for k in ("vx_mm_s", "vy_mm_s", "vz_mm_s"))
         + " mm/s",
         f"peak joint |dq|: q1 {peak('dq1_mm_s'):.4f} mm/s, q2 {peak('dq2_mm_s'):.4f} mm/s, "
         f"q3 {peak('dq3_rad_s'):.6f} rad/s",
