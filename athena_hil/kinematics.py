@@ -312,6 +312,7 @@ class Kinematics:
                           float(kin.s1), float(kin.s3), 0.0 if kin.s3 == 1 else math.pi,
                           g.l1_mm ** 2, g.l3_mm ** 2, 2.0 * g.l2_mm, 4.0 * g.l2_mm ** 2,
                           kin.q3_row_length_mm)
+        self._last_pose: _Pose | None = None     # joint_state's last closed form (margin_values)
 
     @classmethod
     def from_config(cls, cfg: RobotConfig) -> "Kinematics":
@@ -395,6 +396,7 @@ class Kinematics:
         s = self._pose(x_mm, y_mm, z_mm)
         if s is None:
             raise self._unreachable((x_mm, y_mm, z_mm))
+        self._last_pose = s
         dq1, dq2, dq3, ddq1, ddq2, ddq3 = _jet(p, s, vx, vy, vz, ax, ay, az)
         det = _det_a(p, s)
         # One check covers NaN/inf input and overflow within float precision of a boundary.
@@ -426,6 +428,15 @@ class Kinematics:
         """
         x, y, z = _one_tip(tip_mm)
         return dict(zip(MARGIN_NAMES, self._margins(x, y, z)))
+
+    def margin_values(self, x_mm: float, y_mm: float, z_mm: float) -> tuple[float, ...]:
+        """The values of :meth:`margins` in MARGIN_NAMES order for a finite float tip (the
+        watchdog's per-cycle path: no dict).  The tip of the last :meth:`joint_state` call
+        reuses that call's closed form (the same stage values, so the same margins)."""
+        s = self._last_pose
+        if s is not None and s.x == x_mm and s.y == y_mm and s.z == z_mm:
+            return _margin_values(self._p, s.l, s.c, abs(s.h), s.D)
+        return self._margins(x_mm, y_mm, z_mm)
 
     def diagnose(self, tip_mm) -> Reachability:
         """Reachability of one finite tip: failing conditions, margins, det(A), conditioning.

@@ -446,7 +446,7 @@ class Watchdog:
         self._workspace_into(m, x, y, z)
         i = self._box_end
         if kin_margins is None:
-            kin_margins = self.kin.margins((x, y, z)).values()
+            kin_margins = self.kin.margin_values(x, y, z)
         for value in kin_margins:
             m[i] = value
             i += 1
