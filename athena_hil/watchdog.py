@@ -37,6 +37,7 @@ from typing import Sequence
 
 from drivers.base import DriveEvent, DriveEventKind
 
+from .command import MappedCommand
 from .config import AXIS_NAMES, RobotConfig
 from .kinematics import JointState, Kinematics, UnreachableError
 from .smoothing import V_REST, AxisSmoother, Smoother, max_speed_to_stop_within, plan_transition
@@ -172,6 +173,8 @@ class Watchdog:
         self._reported: set = set()
         self._js: JointState | None = None          # IKM of the smoother's current tip
         self._js_tip: tuple[float, float, float] | None = None
+        self._command_memo: tuple = (None, (), ())   # (MappedCommand, v, a_max) of _command
+        self._n_over = wd.max_consecutive_overruns
 
         # ---- boundaries: name, clearance (tip mm), kind
         lim = cfg.limits
@@ -328,11 +331,12 @@ class Watchdog:
         until a fresh sample is neutral.  Drive events stop as :data:`DRIVE_REACTIONS`
         says; ``overruns_in_a_row`` >= watchdog.max_consecutive_overruns stops.
         """
-        axes = smoother.axes
+        ax, ay, az = smoother.axes
         q4 = smoother.q4
-        state_values = (axes[0].p, axes[1].p, axes[2].p, axes[0].v, axes[1].v, axes[2].v,
-                        axes[0].a, axes[1].a, axes[2].a, q4.p, q4.v, q4.a)
-        if not math.isfinite(sum(state_values)):
+        # One sum is NaN/inf if any value is (the values only built for the message).
+        if not math.isfinite(ax.p + ay.p + az.p + ax.v + ay.v + az.v + ax.a + ay.a + az.a
+                             + q4.p + q4.v + q4.a):
+            state_values = (ax.p, ay.p, az.p, ax.v, ay.v, az.v, ax.a, ay.a, az.a, q4.p, q4.v, q4.a)
             bad = [f"{n} = {v!r}" for n, v in zip(_OUTPUT_FIELDS, state_values) if not math.isfinite(v)]
             self._latch(tick, StopKind.QUICK, "non_finite", "smoother state " + ", ".join(bad))
 
@@ -340,7 +344,7 @@ class Watchdog:
             self._latch(tick, drive_reaction(ev.kind), f"drive_{ev.kind.value}", ev.detail)
         if input_fault is not None:
             self._latch(tick, StopKind.CONTROLLED, "input_fault", input_fault)
-        n_over = self.cfg.watchdog.max_consecutive_overruns
+        n_over = self._n_over
         if overruns_in_a_row >= n_over:
             self._latch(tick, StopKind.CONTROLLED, "overruns",
                         f"{overruns_in_a_row} loop overruns in a row (limit {n_over})")
@@ -418,17 +422,27 @@ class Watchdog:
         a = self._a_last
         return ((0.0, a[0]), (0.0, a[1]), (0.0, a[2]), (0.0, a[3]))
 
-    def _command(self, tick: int, commanded) -> tuple[list[float], list[float]]:
+    def _command(self, tick: int, commanded) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """(v, a_max) of x, y, z, twist; a non-finite entry latches a stop and counts as 0."""
+        memo = self._command_memo
+        if commanded is memo[0]:
+            return memo[1], memo[2]
         axes = getattr(commanded, "axes", commanded)
         c = [0.0, 0.0, 0.0, 0.0]
         a = [0.0, 0.0, 0.0, 0.0]
+        finite = True
         for i, cmd in enumerate(axes[:4]):
             v, a_max = cmd if isinstance(cmd, tuple) else (cmd.v, cmd.a_max)
             if not (math.isfinite(v) and math.isfinite(a_max)):
                 self._latch(tick, StopKind.CONTROLLED, "non_finite",
                             f"command {('x', 'y', 'z', 'twist')[i]}: v = {v!r}, a_max = {a_max!r}")
+                finite = False
                 continue
             c[i], a[i] = v, a_max
+        c, a = tuple(c), tuple(a)
+        if finite and type(commanded) is MappedCommand:
+            # The loop passes the same (frozen) mapped command until the next input sample.
+            self._command_memo = (commanded, c, a)
         return c, a
 
     # ------------------------------------------------------------------ boundaries
