@@ -20,6 +20,7 @@ import errno
 import json
 import os
 import pickle
+import select
 import struct
 import subprocess
 import sys
@@ -83,6 +84,9 @@ class Recorder:
         os.set_blocking(self._write_fd, False)
         os.set_blocking(self._proc.stdout.fileno(), False)
         self._status = b""
+        # A zero-timeout poll is cheaper than a read that raises BlockingIOError (the usual case).
+        self._status_poll = select.poll()
+        self._status_poll.register(self._proc.stdout.fileno(), select.POLLIN)
 
     @property
     def error(self) -> str | None:
@@ -112,12 +116,15 @@ class Recorder:
         del self._pending[:n]
 
     def _read_status(self) -> None:
-        try:
-            chunk = os.read(self._proc.stdout.fileno(), 1 << 12)
-        except BlockingIOError:
-            chunk = None
-        except (OSError, ValueError):
-            chunk = b""
+        if not self._status_poll.poll(0):
+            chunk = None          # nothing to read (data, end of file and errors all poll ready)
+        else:
+            try:
+                chunk = os.read(self._proc.stdout.fileno(), 1 << 12)
+            except BlockingIOError:
+                chunk = None
+            except (OSError, ValueError):
+                chunk = b""
         if chunk:
             self._status += chunk
             for line in self._status.split(b"\n"):
