@@ -135,7 +135,7 @@ class ControlLoop:
         stall_queue = list(self.loop_faults)
         stall_left = 0
         stall_ns = 0
-        rec = self.recorder.record
+        rec = self.recorder.queue          # a cycle's rows go to the pipe in one write (flush)
         period_ns = self.scheduler.period_ns
         k = 0
         # A thread waiting for the GIL is handed it after the switch interval at the latest
@@ -240,6 +240,7 @@ class ControlLoop:
                 for ev in self.watchdog.take_events():
                     rec(_EVENTS, (ev.tick, ev.tick * t.setpoint_period_s, ev.kind, ev.detail))
                     self.result.events.append(ev)
+                self.recorder.flush()
                 if self.result.stop_tick is None and self.watchdog.stop_kind is not StopKind.NONE:
                     self.result.stop_tick = k
                 if self.status is not None:

@@ -96,11 +96,20 @@ class Recorder:
         return self._error
 
     def record(self, stream: int, row: tuple) -> None:
-        """Queue one row of stream ``stream``; never blocks."""
+        """Queue one row of stream ``stream`` and write what is queued; never blocks."""
+        self.queue(stream, row)
+        self._push()
+
+    def queue(self, stream: int, row: tuple) -> None:
+        """Queue one row of stream ``stream`` without writing it: :meth:`flush` writes the
+        rows queued since (the loop queues a cycle's rows and flushes once per cycle)."""
         frame = pickle.dumps((stream, row), protocol=pickle.HIGHEST_PROTOCOL)
         self._pending += _LENGTH.pack(len(frame))
         self._pending += frame
         self.rows_recorded[stream] += 1
+
+    def flush(self) -> None:
+        """Write the queued rows to the pipe, as far as it takes them; never blocks."""
         self._push()
 
     def _push(self) -> None:

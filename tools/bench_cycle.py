@@ -18,7 +18,8 @@ the outer one.  Per cycle:
 - ``encode_us``: ``CiA402Drives.write`` (limits, counts, int32 checks, PDO
   packing, the drive monitor) with a bus whose ``send`` is a no-op -- the one
   stand-in, so no bus I/O is timed;
-- ``record_us``: ``Recorder.record`` (pickle + non-blocking pipe write);
+- ``record_us``: ``Recorder.queue`` per row (pickle) + ``Recorder.flush`` (one
+  non-blocking pipe write per cycle);
 - ``total_us``: wake-up to the next sleep, from a second run of the same
   sequence WITHOUT the stage timers (their own cost, ~0.1 us per call, is not in
   it); ``total_cpu_us`` the same cycle on the thread's CPU clock (without the time
@@ -257,7 +258,8 @@ def run_sequence(cfg: RobotConfig, scenario: Scenario, *, staged: bool, bus: str
     loop.smoother.step = t("smoothing_us", loop.smoother.step)
     loop.kin = _LoopKinematics(kin, t("kinematics_us", kin.joint_state))
     drives.write = t("encode_us", drives.write)
-    recorder.record = t("record_us", recorder.record)
+    recorder.queue = t("record_us", recorder.queue)
+    recorder.flush = t("record_us", recorder.flush)
     freeze = cfg.loop.realtime.enabled and cfg.loop.realtime.freeze_gc
     if freeze:                       # as athena-hil run does with loop.realtime
         gc.collect()
