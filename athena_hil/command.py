@@ -128,8 +128,12 @@ class CommandMapper:
         clamped = []
         bad = []
         for raw in (tuple(deflection) + (0.0,)) if n == 3 else deflection:
-            # A string or bool is not a reading; numpy scalars are numbers.Real.
-            d = math.nan if isinstance(raw, bool) or not isinstance(raw, Real) else float(raw)
+            # A string or bool is not a reading; numpy scalars are numbers.Real.  A plain float
+            # (every sample of the loop) skips the ABC check, the slow part of this method.
+            if type(raw) is float:
+                d = raw
+            else:
+                d = math.nan if isinstance(raw, bool) or not isinstance(raw, Real) else float(raw)
             if not math.isfinite(d):
                 self.nan_count += 1
                 clean.append(0.0)
