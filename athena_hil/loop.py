@@ -219,6 +219,7 @@ class ControlLoop:
                 self._track(out)
                 js = joint_state
                 d = sample.deflection
+                tg = decision.targets
                 rec(_TRAJ, (
                     k * t.setpoint_period_s, out.x_mm, out.y_mm, out.z_mm,
                     out.vx_mm_s, out.vy_mm_s, out.vz_mm_s, out.ax_mm_s2, out.ay_mm_s2, out.az_mm_s2,
@@ -229,7 +230,7 @@ class ControlLoop:
                     k, out.dq4_rad_s, out.ddq4_rad_s2,
                     js.det_A_normalised if js is not None else math.nan, int(check.send),
                     int(sampled), d[0], d[1], d[2], d[3],
-                    *(tgt[0] for tgt in decision.targets[:3])))
+                    tg[0][0], tg[1][0], tg[2][0]))
                 change = sample.change_time_s
                 rec(_TIMING, (
                     k, wake.deadline_ns, wake.wake_ns, compute_done_ns, sent_ns,
