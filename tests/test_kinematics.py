@@ -56,17 +56,31 @@ def residuals_ref(tip, q, g: Geometry = G):
 
 
 def newton_ref(tip, q_start):
-    """Solve E1..E3 for q by Newton with a finite-difference Jacobian (no closed form)."""
+    """Solve E1..E3 for q by damped Newton with a finite-difference Jacobian (no closed form).
+
+    A step that leaves the domain of l1', l3' (|h| > l1 or l3) or raises the residual is halved.
+    """
     q = np.array(q_start, dtype=float)
+    r = residuals_ref(tip, q)
     for _ in range(60):
-        r = residuals_ref(tip, q)
         jac = np.empty((3, 3))
         for j in range(3):
             dq = np.zeros(3)
             dq[j] = 1e-7
             jac[:, j] = (residuals_ref(tip, q + dq) - residuals_ref(tip, q - dq)) / 2e-7
         step = np.linalg.solve(jac, r)
-        q -= step
+        for _ in range(30):
+            try:
+                r_new = residuals_ref(tip, q - step)
+            except ValueError:          # math domain error: outside the square roots' domain
+                step = step / 2
+                continue
+            if np.max(np.abs(r_new)) <= np.max(np.abs(r)) or np.max(np.abs(step)) < 1e-13:
+                break
+            step = step / 2
+        else:
+            raise AssertionError(f"reference Newton found no descent step at {tip}")
+        q, r = q - step, r_new
         if np.max(np.abs(step)) < 1e-13:
             return q
     raise AssertionError(f"reference Newton did not converge at {tip}")
