@@ -509,3 +509,18 @@ def test_no_nan_at_the_last_float_before_a_boundary(name, tip_of, inside, outsid
         assert KIN.diagnose(tip_in).condition_number > 1e6   # the boundary is a singularity of A
     with pytest.raises(UnreachableError, match=CONDITIONS[name].split(":")[0]):
         KIN.joint_state(*map(float, tip_out), 1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
+
+
+@FAST
+@given(rcm_near_x0, st.tuples(*[st.floats(-20.0, 20.0)] * 3))
+def test_margin_values_are_the_margins_on_both_paths(rcm, other):
+    """The watchdog's tuple path equals margins() bit for bit: for the tip of the last
+    joint_state call (reused closed form) and for any other tip (fresh evaluation)."""
+    tip = [float(c) for c in tip_ref(*rcm)]
+    try:
+        KIN.joint_state(*tip, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    except UnreachableError:
+        pass
+    assert KIN.margin_values(*tip) == tuple(KIN.margins(tip).values())
+    elsewhere = [c + d for c, d in zip(tip, other)]
+    assert KIN.margin_values(*elsewhere) == tuple(KIN.margins(elsewhere).values())
