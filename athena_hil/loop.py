@@ -194,22 +194,25 @@ class ControlLoop:
                     dq = (js.dq1_mm_s, js.dq2_mm_s, js.dq3_rad_s, out.dq4_rad_s)
                 else:
                     q, dq = self.last_q, None
+                sent = False        # a new setpoint went out this cycle
                 if self.watchdog.state is WatchdogState.QUICK_STOP and quick_stop_until is None:
                     # The quick stop itself carries this cycle's RPDOs and SYNC.
                     self.drives.quick_stop()
                     quick_stop_until = k + self.quick_stop_hold_ticks
                     self.result.stop_tick = k
-                    self.result.setpoints_held += 1
+                    q = self.last_q
                 else:
                     try:
                         self.drives.write(k, q, dq)
                         self.last_q = q
-                        if check.send:
-                            self.result.setpoints_sent += 1
-                        else:
-                            self.result.setpoints_held += 1
+                        sent = check.send
                     except SetpointRefused as exc:     # nothing was sent this tick
                         self.watchdog.refused(k, str(exc))
+                        q = self.last_q    # the record shows what the drives still hold
+                if sent:
+                    self.result.setpoints_sent += 1
+                else:
+                    self.result.setpoints_held += 1
                 sent_ns = self.clock.now_ns()
 
                 # -- 8: record
@@ -228,7 +231,7 @@ class ControlLoop:
                        js.ddq3_rad_s2, js.det_A) if js is not None else (math.nan,) * 7),
                     decision.scale, state.name,
                     k, out.dq4_rad_s, out.ddq4_rad_s2,
-                    js.det_A_normalised if js is not None else math.nan, int(check.send),
+                    js.det_A_normalised if js is not None else math.nan, int(sent),
                     int(sampled), d[0], d[1], d[2], d[3],
                     tg[0][0], tg[1][0], tg[2][0]))
                 change = sample.change_time_s
