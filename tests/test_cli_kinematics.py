@@ -109,3 +109,15 @@ def test_fk_human_output_and_guess(capsys):
 def test_bad_config_path_is_a_usage_error(capsys, tmp_path):
     assert main(["ik", "200", "150", "-100", "--config", str(tmp_path / "missing.yaml")]) == 2
     assert "file not found" in capsys.readouterr().err
+
+
+def test_a_reader_that_goes_away_is_not_a_traceback():
+    """`athena-hil ik ... | head`: the pipe closes before we write; exit 0, nothing on stderr."""
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-m", "athena_hil", "ik", "200", "150", "-100", "--json"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()                      # the reader is gone before the child writes
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0 and b"Traceback" not in err, err.decode()
