@@ -827,6 +827,19 @@ class SimulatorHandle:
         self._buses.append(bus)
         return bus
 
+    @contextlib.contextmanager
+    def sdo_client(self) -> Iterator[Callable[[int], canopen.RemoteNode]]:
+        """A CANopen client of its own on the channel while the simulator serves SDO in the
+        background (to read objects back independently of the master); yields
+        ``node(node_id) -> canopen.RemoteNode`` with the simulated drive's EDS."""
+        net = canopen.Network(self.open_bus())
+        notifier = can.Notifier(net.bus, net.listeners, timeout=0.01)
+        try:
+            with self.simulator.serve_in_background():
+                yield lambda node_id: net.add_node(node_id, str(EDS_PATH))
+        finally:
+            notifier.stop(1.0)
+
     def inject(self, spec: FaultSpec) -> None:
         self.simulator.inject(spec)
 

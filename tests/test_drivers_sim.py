@@ -14,7 +14,6 @@ import pytest
 from athena_hil.config import load_config
 from drivers.base import (DriveError, DriveEventKind, FaultSpec, PowerState, SetpointRefused,
                           power_state)
-from drivers.cia402 import EDS_PATH
 from drivers.simulator import start_simulated_system
 
 CFG = load_config()                       # 100 Hz, feedback every SYNC, heartbeat 0.1 s
@@ -65,26 +64,21 @@ def first(events, kind, node=None):
 # --------------------------------------------------------------------------- start-up
 def test_sdo_configuration_reads_back_over_an_independent_client(system):
     drives, handle = system()
-    net = canopen.Network(handle.open_bus())
-    notifier = can.Notifier(net.bus, net.listeners, timeout=0.01)
-    try:
-        with handle.simulator.serve_in_background():
-            for i, node_id in enumerate(NODES):
-                node = net.add_node(node_id, str(EDS_PATH))
-                r = lambda idx, sub=None: (node.sdo[idx] if sub is None else node.sdo[idx][sub]).raw
-                assert r(0x6060) == 8 and r(0x6061) == 8                # CSP
-                assert (r(0x60C2, 1), r(0x60C2, 2)) == (10, -3)         # 10 x 10^-3 s = t_s
-                assert r(0x6065) == round(WINDOW[i] * CPU[i])           # window in counts
-                assert r(0x1017) == 100                                 # ms
-                assert r(0x605A) == 6 and r(0x6085) > 0
-                assert r(0x1400, 1) == 0x200 + node_id and r(0x1400, 2) == 1
-                assert [r(0x1600, s) for s in (0, 1, 2)] == [2, 0x60400010, 0x607A0020]
-                assert r(0x1800, 1) == 0x180 + node_id and r(0x1800, 2) == 1   # every SYNC
-                assert [r(0x1A00, s) for s in (0, 1, 2)] == [2, 0x60410010, 0x60640020]
-                assert r(0x1401, 1) & 0x80000000 and r(0x1801, 1) & 0x80000000  # not used
-                assert power_state(r(0x6041)) is PowerState.OPERATION_ENABLED
-    finally:
-        notifier.stop(1.0)
+    with handle.sdo_client() as client:
+        for i, node_id in enumerate(NODES):
+            node = client(node_id)
+            r = lambda idx, sub=None: (node.sdo[idx] if sub is None else node.sdo[idx][sub]).raw
+            assert r(0x6060) == 8 and r(0x6061) == 8                # CSP
+            assert (r(0x60C2, 1), r(0x60C2, 2)) == (10, -3)         # 10 x 10^-3 s = t_s
+            assert r(0x6065) == round(WINDOW[i] * CPU[i])           # window in counts
+            assert r(0x1017) == 100                                 # ms
+            assert r(0x605A) == 6 and r(0x6085) > 0
+            assert r(0x1400, 1) == 0x200 + node_id and r(0x1400, 2) == 1
+            assert [r(0x1600, s) for s in (0, 1, 2)] == [2, 0x60400010, 0x607A0020]
+            assert r(0x1800, 1) == 0x180 + node_id and r(0x1800, 2) == 1   # every SYNC
+            assert [r(0x1A00, s) for s in (0, 1, 2)] == [2, 0x60410010, 0x60640020]
+            assert r(0x1401, 1) & 0x80000000 and r(0x1801, 1) & 0x80000000  # not used
+            assert power_state(r(0x6041)) is PowerState.OPERATION_ENABLED
 
 
 def test_can_log_shows_the_whole_sequence(system, tmp_path):
@@ -322,15 +316,10 @@ def test_velocity_feedforward_and_feedback_pdos(system, tmp_path):
 
 def test_simulated_drive_refuses_what_it_cannot_do(system):
     drives, handle = system()
-    net = canopen.Network(handle.open_bus())
-    notifier = can.Notifier(net.bus, net.listeners, timeout=0.01)
-    try:
-        with handle.simulator.serve_in_background():
-            node = net.add_node(1, str(EDS_PATH))
-            with pytest.raises(canopen.SdoAbortedError) as mode:
-                node.sdo[0x6060].raw = 1                       # profile position: not offered
-            with pytest.raises(canopen.SdoAbortedError) as mapping:
-                node.sdo[0x1A00][1].raw = 0x60770010           # torque: not mappable here
-    finally:
-        notifier.stop(1.0)
+    with handle.sdo_client() as client:
+        node = client(1)
+        with pytest.raises(canopen.SdoAbortedError) as mode:
+            node.sdo[0x6060].raw = 1                       # profile position: not offered
+        with pytest.raises(canopen.SdoAbortedError) as mapping:
+            node.sdo[0x1A00][1].raw = 0x60770010           # torque: not mappable here
     assert mode.value.code == 0x06090030 and mapping.value.code == 0x06040041

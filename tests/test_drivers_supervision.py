@@ -14,12 +14,11 @@ import time
 import uuid
 
 import can
-import canopen
 import pytest
 
 from athena_hil.config import ConfigError, DEFAULT_CONFIG_PATH, load_config, load_yaml_file, parse_config
 from drivers.base import DriveEventKind, PowerState, power_state
-from drivers.cia402 import EDS_PATH, CiA402Drives
+from drivers.cia402 import CiA402Drives
 from drivers.simulator import DriveSimulator, start_simulated_system
 
 CFG = load_config()
@@ -105,21 +104,16 @@ def test_supervision_objects_read_back_over_an_independent_client(cfg):
     drives, handle = start_simulated_system(cfg, initial_q=Q0)
     try:
         drives.configure()
-        net = canopen.Network(handle.open_bus())
-        notifier = can.Notifier(net.bus, net.listeners, timeout=0.01)
-        try:
-            with handle.simulator.serve_in_background():
-                for i, node_id in enumerate(NODES):
-                    node = net.add_node(node_id, str(EDS_PATH))
-                    consumer = node.sdo[0x1016][1].raw
-                    assert consumer >> 16 == MASTER                          # producer node
-                    assert consumer & 0xFFFF == round(TIMEOUT_S * 1000)      # ms
-                    assert node.sdo[0x6007].raw == 3                         # quick stop
-                    limits = (node.sdo[0x607D][1].raw, node.sdo[0x607D][2].raw)
-                    assert limits == expected_limits(cfg, i)
-                    assert limits[0] < limits[1]
-        finally:
-            notifier.stop(1.0)
+        with handle.sdo_client() as client:
+            for i, node_id in enumerate(NODES):
+                node = client(node_id)
+                consumer = node.sdo[0x1016][1].raw
+                assert consumer >> 16 == MASTER                          # producer node
+                assert consumer & 0xFFFF == round(TIMEOUT_S * 1000)      # ms
+                assert node.sdo[0x6007].raw == 3                         # quick stop
+                limits = (node.sdo[0x607D][1].raw, node.sdo[0x607D][2].raw)
+                assert limits == expected_limits(cfg, i)
+                assert limits[0] < limits[1]
     finally:
         handle.close()
     if cfg is CFG_SIGN:
