@@ -78,13 +78,18 @@ class TransitionPlan:
 
     def max_excursion(self) -> float:
         """Largest |dp| reached during the transition (piece ends and velocity zeros)."""
-        best = abs(self.dp_end)
-        for t0, t1, dp, v, a, j in self.pieces:
-            best = max(best, abs(dp))
-            for tau in _quadratic_roots(0.5 * j, a, v):
-                if 0.0 < tau < t1 - t0:
-                    best = max(best, abs(dp + tau * (v + tau * (0.5 * a + tau * j / 6.0))))
-        return best
+        return _max_excursion(self.pieces, self.dp_end)
+
+
+def _max_excursion(pieces, dp_end: float) -> float:
+    """Largest |dp| over ``pieces`` (a plan's) ending at ``dp_end``: piece ends and velocity zeros."""
+    best = abs(dp_end)
+    for t0, t1, dp, v, a, j in pieces:
+        best = max(best, abs(dp))
+        for tau in _quadratic_roots(0.5 * j, a, v):
+            if 0.0 < tau < t1 - t0:
+                best = max(best, abs(dp + tau * (v + tau * (0.5 * a + tau * j / 6.0))))
+    return best
 
 
 def _quadratic_roots(c2: float, c1: float, c0: float) -> tuple[float, ...]:
@@ -222,6 +227,39 @@ class AxisSmoother:
         if self._plan_obj is None:
             self._plan_obj = TransitionPlan(*self._plan_start, *self._raw)
         return self._plan_obj
+
+    @property
+    def in_transition(self) -> bool:
+        """True while a plan runs (False when cruising or at rest): :attr:`plan` without building it."""
+        return self._ticks != 0
+
+    @property
+    def plan_key(self) -> tuple | None:
+        """Equal for two axes running the same plan (the same start state, target and limit),
+        None when no plan runs: :attr:`plan`'s equality without building the plan."""
+        return (self._plan_start, self._raw) if self._ticks else None
+
+    def plan_excursion(self) -> tuple[float, float]:
+        """(dp_end, largest |dp|) of the running plan relative to its start, as
+        ``plan.dp_end`` and ``plan.max_excursion()`` (no plan: (0.0, 0.0))."""
+        if not self._ticks:
+            return 0.0, 0.0
+        return self._dp_end, _max_excursion(self._pieces, self._dp_end)
+
+    def copy_from(self, other: "AxisSmoother") -> None:
+        """Take over ``other``'s whole state and running plan (the watchdog's scratch copies).
+
+        The plan's own slots are copied only while ``other`` runs one: without a plan they
+        are never read, and set_target sets them all when it starts one.
+        """
+        self.p, self.v, self.a = other.p, other.v, other.a
+        self.target, self.target_a_max = other.target, other.target_a_max
+        self._accel_ticks, self._period_s = other._accel_ticks, other._period_s
+        self._n, self._p0, self._ticks = other._n, other._p0, other._ticks
+        self._raw, self._plan_obj = other._raw, other._plan_obj
+        if other._ticks:
+            self._plan_start, self._pieces, self._piece = other._plan_start, other._pieces, other._piece
+            self._cur, self._t_switch, self._dp_end = other._cur, other._t_switch, other._dp_end
 
     def set_target(self, v_target: float, a_max: float) -> None:
         """Command a new velocity; plans only if it differs from the current target.

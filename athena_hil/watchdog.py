@@ -132,7 +132,6 @@ _LATCHED = (WatchdogState.STOPPING, WatchdogState.STOPPED, WatchdogState.QUICK_S
 _NO_EVENTS: tuple[WatchdogEvent, ...] = ()
 _OUTPUT_FIELDS = ("x_mm", "y_mm", "z_mm", "vx_mm_s", "vy_mm_s", "vz_mm_s", "ax_mm_s2", "ay_mm_s2",
                   "az_mm_s2", "q4_rad", "dq4_rad_s", "ddq4_rad_s2")
-_AXIS_SLOTS = AxisSmoother.__slots__
 _NO_MOTION = (0.0, 0.0, 0.0)
 _JOINT_FIELDS = ("q1_mm", "q2_mm", "q3_rad", "dq1_mm_s", "dq2_mm_s", "dq3_rad_s", "ddq1_mm_s2",
                  "ddq2_mm_s2", "ddq3_rad_s2", "det_A", "det_A_normalised")
@@ -231,7 +230,7 @@ class Watchdog:
 
         # ---- scratch axes for the predictions, and the stop-plan cache per axis
         self._scratch = [AxisSmoother(0.0, self._accel_ticks, self._t_s) for _ in range(4)]
-        self._cache_plan: list = [None] * 4
+        self._cache_key: list = [None] * 4
         self._cache_ext = [(0.0, 0.0, 0.0)] * 4
         self._ext_t = [(0.0, 0.0, 0.0)] * 4    # (lo, hi, end) relative displacement, candidate
         self._ext_0 = [None] * 4               # same for target 0, computed when needed
@@ -685,7 +684,7 @@ class Watchdog:
             target = 0.0
             if axis.at_rest:
                 return _NO_MOTION
-        cruise = axis.a == 0.0 and target == axis.v and axis.plan is None
+        cruise = axis.a == 0.0 and target == axis.v and not axis.in_transition
         if cruise:
             # Cruising at the target: the prediction is the same every tick, relative to p.
             key = (target, axis.target_a_max, a_max)
@@ -693,13 +692,7 @@ class Watchdog:
             if memo is not None and memo[0] == key:
                 return memo[1]
         s = self._scratch[i]
-        for name in _AXIS_SLOTS:
-            # Slots a fresh axis has not set yet are only read while a plan runs,
-            # and a plan sets them: skipping them copies the state exactly.
-            try:
-                setattr(s, name, getattr(axis, name))
-            except AttributeError:
-                pass
+        s.copy_from(axis)
         p0 = axis.p
         fresh_at = None
         if target != s.target:
@@ -710,14 +703,14 @@ class Watchdog:
         if s.target != 0.0:
             s.set_target(0.0, a_max)
             fresh_at = p1
-        plan = s.plan
-        if plan is None:
+        plan_key = s.plan_key
+        if plan_key is None:
             lo, hi, end = p1, p1, p1
         elif fresh_at is not None:
-            lo, hi, end = _plan_extent(plan, fresh_at)
-            self._cache_plan[i], self._cache_ext[i] = plan, (lo, hi, end)
-        elif self._cache_plan[i] is plan or self._cache_plan[i] == plan:
-            self._cache_plan[i] = plan
+            lo, hi, end = _plan_extent(*s.plan_excursion(), fresh_at)
+            self._cache_key[i], self._cache_ext[i] = plan_key, (lo, hi, end)
+        elif self._cache_key[i] == plan_key:
+            self._cache_key[i] = plan_key
             lo, hi, end = self._cache_ext[i]
         else:
             # A stop plan the watchdog did not see start: run it out on the scratch.
@@ -726,7 +719,7 @@ class Watchdog:
                 p, _, _ = s.step()
                 lo, hi = min(lo, p), max(hi, p)
             end = s.p
-            self._cache_plan[i], self._cache_ext[i] = plan, (lo, hi, end)
+            self._cache_key[i], self._cache_ext[i] = plan_key, (lo, hi, end)
         out = (min(lo, p0, p1) - p0, max(hi, p0, p1) - p0, end - p0)
         if cruise:
             self._cruise_memo[i] = (key, out)
@@ -852,15 +845,15 @@ class Watchdog:
         return tuple(out)
 
 
-def _plan_extent(plan, start: float) -> tuple[float, float, float]:
-    """Absolute (lo, hi, end) of a stop plan starting at ``start``.
+def _plan_extent(dp_end: float, excursion: float, start: float) -> tuple[float, float, float]:
+    """Absolute (lo, hi, end) of a stop plan starting at ``start``, from its end
+    displacement and largest excursion (AxisSmoother.plan_excursion).
 
     A stop whose largest excursion is its end displacement is monotone (the
     velocity keeps its sign), so it lies between start and end; otherwise only
     the excursion's size is known and both sides are assumed.
     """
-    end = start + plan.dp_end
-    excursion = plan.max_excursion()
-    if excursion <= abs(plan.dp_end) * (1.0 + 1e-9) + 1e-12:
+    end = start + dp_end
+    if excursion <= abs(dp_end) * (1.0 + 1e-9) + 1e-12:
         return min(start, end), max(start, end), end
     return start - excursion, start + excursion, end

@@ -349,3 +349,47 @@ def test_smoother_wakes_up_for_a_target_set_on_an_axis_directly():
     assert sm.step() is rest                      # idle: the same output, nothing recomputed
     sm.axes[1].set_target(5.0, 30.0)
     assert sm.step().vy_mm_s > 0.0
+
+
+# --------------------------------------------------------------------- copies and plan identity
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.integers(1, 40), st.floats(-12.0, 12.0)), min_size=1, max_size=6),
+       st.integers(0, 30))
+def test_copy_from_continues_exactly_like_the_original(changes, extra_ticks):
+    """A scratch copy taken at any tick (mid-plan, cruising or at rest) steps bit for bit like
+    the original, and its plan key and excursion are the original's."""
+    ax = AxisSmoother(3.0, N_DT, T_S)
+    for ticks, v in changes:
+        ax.set_target(v, 30.0)
+        for _ in range(ticks):
+            ax.step()
+    for _ in range(extra_ticks):
+        ax.step()
+    copy = AxisSmoother(-50.0, N_DT, T_S)
+    copy.copy_from(ax)
+    assert copy.plan_key == ax.plan_key
+    assert copy.plan_excursion() == ax.plan_excursion()
+    for _ in range(N_DT * 3):
+        assert copy.step() == ax.step()
+    copy.set_target(-4.0, 60.0)
+    ax.set_target(-4.0, 60.0)
+    assert [copy.step() for _ in range(40)] == [ax.step() for _ in range(40)]
+
+
+def test_plan_key_and_excursion_agree_with_the_plan():
+    ax = AxisSmoother(0.0, N_DT, T_S)
+    assert (ax.plan_key, ax.in_transition, ax.plan_excursion()) == (None, False, (0.0, 0.0))
+    ax.set_target(5.0, 30.0)
+    ax.step()
+    plan = ax.plan
+    assert ax.in_transition
+    assert ax.plan_excursion() == (plan.dp_end, plan.max_excursion())
+    twin = AxisSmoother(0.0, N_DT, T_S)
+    twin.set_target(5.0, 30.0)
+    assert twin.plan_key == ax.plan_key and twin.plan == plan       # same plan, planned apart
+    twin_other = AxisSmoother(0.0, N_DT, T_S)
+    twin_other.set_target(5.0, 60.0)
+    assert twin_other.plan_key != ax.plan_key and twin_other.plan != plan
+    for _ in range(N_DT):
+        ax.step()
+    assert (ax.plan_key, ax.in_transition) == (None, False)       # cruising at the target
