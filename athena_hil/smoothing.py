@@ -426,7 +426,9 @@ class Smoother:
             t = smoother.target
             if v != t and not (abs(v) < V_REST and t == 0.0):
                 smoother.set_target(v, cmd[1] if isinstance(cmd, tuple) else cmd.a_max)
-        self._idle = False
+                # Only a new target ends idling: at rest with the same targets, step keeps
+                # returning the output it has (the loop sets targets every tick).
+                self._idle = False
 
     def set_axis_target(self, index: int, v_target: float, a_max: float) -> None:
         """Set one channel's target: 0, 1, 2 = x, y, z; 3 = q4 (with the q4 channel only)."""
