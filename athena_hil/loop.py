@@ -135,6 +135,7 @@ class ControlLoop:
         stall_queue = list(self.loop_faults)
         stall_left = 0
         stall_ns = 0
+        ikm_of = None                      # the smoother output that joint_state / error are of
         rec = self.recorder.queue          # a cycle's rows go to the pipe in one write (flush)
         period_ns = self.scheduler.period_ns
         k = 0
@@ -178,11 +179,14 @@ class ControlLoop:
                 out = self.smoother.step()
 
                 # -- 5/6: kinematics and the joint checks
-                joint_state, error = None, None
-                try:
-                    joint_state = self.kin.joint_state(*out[:9])
-                except (UnreachableError, NonFiniteInputError) as exc:
-                    error = exc
+                if out is not ikm_of:
+                    # At rest the smoother returns the same output object: its IKM is the same.
+                    joint_state, error = None, None
+                    try:
+                        joint_state = self.kin.joint_state(*out[:9])
+                    except (UnreachableError, NonFiniteInputError) as exc:
+                        error = exc
+                    ikm_of = out
                 check = self.watchdog.check_joints(k, out, joint_state, error)
 
                 # -- 7: setpoints then SYNC; a held setpoint repeats the last one sent
