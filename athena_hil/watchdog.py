@@ -33,6 +33,7 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass
+from functools import partial
 from typing import Sequence
 
 from drivers.base import DriveEvent, DriveEventKind
@@ -394,7 +395,8 @@ class Watchdog:
             name, detail = limiting
             if name not in self._announced:
                 self._announced.add(name)
-                self._event(tick, "slowdown", detail)
+                # A comfort scaling's message is built only here, when it is announced.
+                self._event(tick, "slowdown", detail if isinstance(detail, str) else detail())
         elif self.state is WatchdogState.SLOWING:
             self.state = WatchdogState.RUNNING
             self._event(tick, "slowdown_end", "no boundary limits the command")
@@ -563,9 +565,9 @@ class Watchdog:
 
         # 1. comfort: the approach speed toward each boundary <= its allowed speed
         for j in active:
-            s, detail = self._comfort(j, T)
+            s = self._comfort(j, T)
             if s < 1.0 and (s < best or limiting is None):
-                best, limiting = s, (self.boundary_names[j], detail)
+                best, limiting = s, (self.boundary_names[j], partial(self._comfort_detail, j, s))
 
         # 2. guarantee: the stop that follows one tick at T must end inside.  Only a
         # boundary within a stop's reach can be crossed by it.
@@ -587,8 +589,9 @@ class Watchdog:
                 limiting = (name, f"{name}: every axis set to 0 (stop verified last cycle)")
         return limiting
 
-    def _comfort(self, j: int, T: list[float]) -> tuple[float, str]:
-        """Scale the axes of T that approach boundary j so its approach speed is allowed."""
+    def _comfort(self, j: int, T: list[float]) -> float:
+        """Scale the axes of T that approach boundary j so its approach speed is allowed;
+        return the scale (1.0: not scaled)."""
         g, gn = self._g[j], self._gn[j]
         n0, n1, n2 = g[0] / gn, g[1] / gn, g[2] / gn
         toward = 0.0         # approach speed of the axes moving toward the boundary (> 0)
@@ -599,28 +602,34 @@ class Watchdog:
             else:
                 away -= ni * ti
         if toward <= 0.0:
-            return 1.0, ""
+            return 1.0
         dist = self._d[j]
         if j == self._det_index:
             band = self._det_warn - self._det_stop - self._det_clear
             allowed = self._v_top * min(1.0, max(0.0, self._m[j] / band))
-            what = (f"det_A: normalised |det A| {self._m[j] + self._det_stop + self._det_clear:.4f} "
-                    f"below det_warn {self._det_warn:g}")
         else:
             allowed = (0.0 if dist <= 0.0 else
                        min(dist / self._tau_s,
                            max_speed_to_stop_within(dist, self._a_low, self._accel_ticks, self._t_s)))
-            what = (f"{self.boundary_names[j]}: {dist + self._clear[j]:.3f} mm from the limit "
-                    f"(clearance {self._clear[j]:g} mm)")
         if allowed < self._creep:
             allowed = 0.0
         if toward + away <= allowed:
-            return 1.0, ""
+            return 1.0
         s = max(0.0, min(1.0, (allowed - away) / toward))
         for i, ni in enumerate((n0, n1, n2)):
             if ni * T[i] < 0.0:
                 T[i] *= s
-        return s, f"{what}: approach scaled by {s:.3f}"
+        return s
+
+    def _comfort_detail(self, j: int, s: float) -> str:
+        """The slowdown message of a comfort scaling by ``s`` at boundary j (this tick's margins)."""
+        if j == self._det_index:
+            what = (f"det_A: normalised |det A| {self._m[j] + self._det_stop + self._det_clear:.4f} "
+                    f"below det_warn {self._det_warn:g}")
+        else:
+            what = (f"{self.boundary_names[j]}: {self._d[j] + self._clear[j]:.3f} mm from the limit "
+                    f"(clearance {self._clear[j]:g} mm)")
+        return f"{what}: approach scaled by {s:.3f}"
 
     def _verify(self, smoother: Smoother, T: list[float], a_cmd: list[float],
                 active: list[int]) -> list[int]:
