@@ -205,6 +205,7 @@ class Watchdog:
         self._mx = [0.0] * n           # scratch margins (gradient steps, rest point)
         self._g = [[0.0, 0.0, 0.0] for _ in range(n)]   # gradients (native units per mm)
         self._gn = [0.0] * n
+        self._n = [_NO_MOTION] * n     # inward unit normals g / |g|
         self._d = [0.0] * n            # tip distances to the boundaries minus clearance (mm)
         self._g_tip: tuple[float, float, float] | None = None
         self._far = [0.0] * n          # tip distance below which a boundary is considered
@@ -505,7 +506,10 @@ class Watchdog:
             for j in range(len(m)):
                 self._g[j][k] = sgn * (mx[j] - m[j]) / h
         for j, g in enumerate(self._g):
-            self._gn[j] = math.sqrt(g[0] * g[0] + g[1] * g[1] + g[2] * g[2])
+            gn = self._gn[j] = math.sqrt(g[0] * g[0] + g[1] * g[1] + g[2] * g[2])
+            # The inward normal, used by every check until the next refresh; a boundary without
+            # a gradient has no direction (only its exact margin checks it).
+            self._n[j] = (g[0] / gn, g[1] / gn, g[2] / gn) if gn > 0.0 else _NO_MOTION
         self._g_tip = (x, y, z)
         # Where scaling starts: the comfort zone; for det(A) its warning band as a tip distance.
         far = self._far
@@ -592,8 +596,7 @@ class Watchdog:
     def _comfort(self, j: int, T: list[float]) -> float:
         """Scale the axes of T that approach boundary j so its approach speed is allowed;
         return the scale (1.0: not scaled)."""
-        g, gn = self._g[j], self._gn[j]
-        n0, n1, n2 = g[0] / gn, g[1] / gn, g[2] / gn
+        n0, n1, n2 = self._n[j]
         toward = 0.0         # approach speed of the axes moving toward the boundary (> 0)
         away = 0.0           # and of the others (<= 0)
         for ni, ti in ((n0, T[0]), (n1, T[1]), (n2, T[2])):
@@ -646,11 +649,12 @@ class Watchdog:
             ext_0[i] = ext_t[i] if T[i] == 0.0 else None
         failing = []
         d = self._d
+        normals = self._n
         for j in active:
-            g, gn = self._g[j], self._gn[j]
+            n_j = normals[j]
             worst = d[j]
             for i in range(3):
-                ni = g[i] / gn
+                ni = n_j[i]
                 if ni == 0.0:
                     continue
                 lo, hi, _ = ext_t[i]
