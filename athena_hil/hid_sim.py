@@ -40,7 +40,7 @@ from pyspacemouse import (
 )
 
 from .inputs import InputError, SpaceMouseInput
-from .scenario import Scenario, deflection_at_tick
+from .scenario import Scenario, deflection_at_tick, event_ticks
 
 REPORT_TRANSLATION = 1
 REPORT_ROTATION = 2
@@ -249,6 +249,7 @@ class SimulatedSpaceMouseInput(SpaceMouseInput):
         self.name = f"sim-spacemouse:{scenario.name}"
         self.duration_s = scenario.duration_s
         self.period_s = period_s
+        self._event_ticks = event_ticks(scenario, period_s)     # read every report tick
         self._axis_scale = get_device_specs()[device_name].axis_scale
         self._every = max(1, round(REPORT_PERIOD_S / period_s))
         self._faults = sorted(faults, key=lambda f: f.at_tick)
@@ -285,7 +286,7 @@ class SimulatedSpaceMouseInput(SpaceMouseInput):
                 self._apply(self._faults.pop(0))
             if self._silent or k % self._every:
                 continue
-            counts = self._counts(deflection_at_tick(self.scenario, k, self.period_s))
+            counts = self._counts(deflection_at_tick(self.scenario, k, self.period_s, self._event_ticks))
             if any(counts) or counts != self._sent:
                 self._send(counts)
         self._next_tick = max(self._next_tick, tick + 1)

@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from .config import REPO_ROOT
-from .scenario import Scenario, ScenarioError, deflection_at_tick, event_tick, load_scenario
+from .scenario import Scenario, ScenarioError, deflection_at_tick, event_ticks, load_scenario
 
 Deflection = tuple[float, float, float, float]
 ZERO_DEFLECTION: Deflection = (0.0, 0.0, 0.0, 0.0)
@@ -135,12 +135,12 @@ class ScenarioInput(_Opened, InputSource):
         self.duration_s = scenario.duration_s
         # Effective changes as (tick, time_s); events on one tick collapse to the last, as
         # deflection_at_tick does.
+        self._event_ticks = event_ticks(scenario, self.period_s)   # sampled every u ticks
         self._change_ticks: list[int] = []
         self._change_times_s: list[float] = []
         held = ZERO_DEFLECTION
-        for i, event in enumerate(scenario.events):
-            tick = event_tick(event, self.period_s)
-            if i + 1 < len(scenario.events) and event_tick(scenario.events[i + 1], self.period_s) == tick:
+        for i, (event, tick) in enumerate(zip(scenario.events, self._event_ticks)):
+            if i + 1 < len(scenario.events) and self._event_ticks[i + 1] == tick:
                 continue
             if not _same(event.deflection, held):
                 self._change_ticks.append(tick)
@@ -154,7 +154,7 @@ class ScenarioInput(_Opened, InputSource):
         start = self._start()
         i = bisect.bisect_right(self._change_ticks, tick)
         change = start + self._change_times_s[i - 1] if i else None
-        return InputSample(tick, deflection_at_tick(self.scenario, tick, self.period_s),
+        return InputSample(tick, deflection_at_tick(self.scenario, tick, self.period_s, self._event_ticks),
                            change, None, 0, None)
 
     def close(self) -> None:

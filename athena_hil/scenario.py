@@ -22,7 +22,7 @@ import bisect
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 from .config import CONFIG_DIR, ConfigError, describe_value, load_yaml_file
 
@@ -179,13 +179,22 @@ def event_tick(event: ScenarioEvent, period_s: float) -> int:
     return round(event.time_s / period_s)
 
 
-def deflection_at_tick(scenario: Scenario, tick: int,
-                       period_s: float) -> tuple[float, float, float, float]:
+def event_ticks(scenario: Scenario, period_s: float) -> list[int]:
+    """:func:`event_tick` of every event, in order (non-decreasing: the events are time-ordered)."""
+    return [event_tick(e, period_s) for e in scenario.events]
+
+
+def deflection_at_tick(scenario: Scenario, tick: int, period_s: float,
+                       ticks: Sequence[int] | None = None) -> tuple[float, float, float, float]:
     """The deflection the device shows at integer ``tick`` (time ``tick * period_s``).
 
     Event i applies from tick ``round(time_s / period_s)`` until the next event
     applies; before the first event the deflection is zero.  If two events round
-    to the same tick, the later one wins.
+    to the same tick, the later one wins.  ``ticks``: :func:`event_ticks` of the
+    scenario at ``period_s``, for a caller that samples it every cycle.
     """
-    i = bisect.bisect_right(scenario.events, tick, key=lambda e: event_tick(e, period_s))
+    if ticks is None:
+        i = bisect.bisect_right(scenario.events, tick, key=lambda e: event_tick(e, period_s))
+    else:
+        i = bisect.bisect_right(ticks, tick)
     return scenario.events[i - 1].deflection if i else (0.0, 0.0, 0.0, 0.0)

@@ -116,3 +116,20 @@ def test_event_tick_rounds_to_nearest_at_1khz():
     s = parse_scenario(_doc(events=[{"time_s": 0.0104, "deflection": [0.2, 0, 0]}]), "m")
     assert deflection_at_tick(s, 9, 0.001) == (0.0, 0.0, 0.0, 0.0)
     assert deflection_at_tick(s, 10, 0.001) == (0.2, 0.0, 0.0, 0.0)
+
+
+def test_deflection_with_precomputed_event_ticks_is_the_same(tmp_path):
+    """The sampling inputs pass event_ticks() once; the answer is deflection_at_tick's own,
+    including events off the tick grid and two events on one tick (the later wins)."""
+    from athena_hil.scenario import event_ticks
+    s = parse_scenario({"name": "grid", "description": "off-grid and same-tick events",
+                        "duration_s": 1.0,
+                        "events": [{"time_s": 0.0104, "deflection": [0.1, 0, 0]},
+                                   {"time_s": 0.0149, "deflection": [0.2, 0, 0]},
+                                   {"time_s": 0.0151, "deflection": [0.3, 0, 0]},
+                                   {"time_s": 0.5, "deflection": [0, 0, 0]}]}, "test")
+    for period in (0.01, 0.001):
+        ticks = event_ticks(s, period)
+        assert ticks == sorted(ticks)
+        for tick in range(0, round(1.0 / period) + 2):
+            assert deflection_at_tick(s, tick, period, ticks) == deflection_at_tick(s, tick, period)
