@@ -36,5 +36,18 @@ def test_bench_reports_every_stage_for_both_configs_and_buses(capsys):
                     assert 0.0 <= stats["median"] <= stats["p99"], (bus, key)
             r = seq["ruckig"]
             if r is not None:                 # ruckig is the optional 'bench' extra
-                assert r["ticks"] >= 30 and r["ruckig_us"]["count"] == r["ticks"]
-    assert set(report["targets"]) >= {"total_p99_le_100_us", "smoothing_within_3x_ruckig"}
+                assert r["ticks"] >= 30
+                for ref in ("smoothing", "ruckig", "ruckig_with_state"):
+                    assert r[f"{ref}_us"]["count"] == r["ticks"]
+                    assert r[f"{ref}_replan_us"]["count"] == r["replan_ticks"] >= 1
+                # reading the new state is more work than the update alone
+                assert r["ruckig_with_state_us"]["mean"] > r["ruckig_us"]["mean"]
+                assert set(r["ratio"]) == {"ruckig", "ruckig_with_state"}
+    targets = report["targets"]
+    for key in ("total_p99_le_100_us", "smoothing_within_3x_ruckig", "sequences"):
+        assert set(targets[key]) == {"table1", "boundary"}
+    for name, entry in targets["sequences"].items():
+        totals = [c["sequences"][name]["null_bus"]["total_us"]["p99"] for c in report["configs"].values()]
+        assert entry["total_p99_us_worst"] == max(totals)
+        assert targets["total_p99_le_100_us"][name] == (
+            max(totals) <= 100.0 and entry["total_cpu_p99_us_worst"] <= 100.0)

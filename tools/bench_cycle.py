@@ -45,11 +45,16 @@ watchdog fed it, per tick) against Ruckig's 3-DoF velocity-interface update
 (``ruckig.InputParameter(3)``, ``control_interface = Velocity``, the same
 a_max, and the smoother's stretched-transition jerk cap
 STRETCH_JERK_FACTOR * a_max / dt as max_jerk): per tick, all ticks and replan
-ticks (a target changed) separately.  Ruckig is the optional ``bench`` extra
-(``pip install -e '.[bench]'``); without it that part is left out.
+ticks (a target changed) separately, against two Ruckig references: ``ruckig``,
+the update alone (``update`` + ``pass_to_input``), and ``ruckig_with_state``,
+the update plus reading its new position, velocity and acceleration, which a
+loop must do to use it and which ``Smoother.step`` returns.  Ruckig is the
+optional ``bench`` extra (``pip install -e '.[bench]'``); without it that part
+is left out.
 
-Targets (issue 6): total compute p99 <= 100 us in every case (wall and CPU); smoothing within
-3x of Ruckig, compared on the per-tick MEAN over all ticks and on replan ticks
+Targets (issue 6), reported per command sequence over the rates benched: total
+compute p99 <= 100 us (wall and CPU); smoothing within 3x of Ruckig, compared
+on the per-tick MEAN over all ticks and on replan ticks, against each reference
 (p99 ratios are printed too).  Figures depend on the machine and its load.
 """
 
@@ -320,9 +325,9 @@ def smoother_vs_ruckig(cfg: RobotConfig, targets: list[tuple], tip) -> dict | No
         inp.max_jerk = [STRETCH_JERK_FACTOR * a / t.accel_time_s for a in a_now]
 
     limits(targets[0])
-    s_ns, r_ns, replan = [], [], []
+    s_ns, r_ns, rs_ns, replan = [], [], [], []
     for _ in range(3):            # warm-up passes, then the timed one
-        s_ns.clear(), r_ns.clear(), replan.clear()
+        s_ns.clear(), r_ns.clear(), rs_ns.clear(), replan.clear()
         sm = Smoother(t, tuple(tip), q4_channel=cfg.command.twist_enabled)
         prev = None
         gc.disable()
@@ -344,24 +349,30 @@ def smoother_vs_ruckig(cfg: RobotConfig, targets: list[tuple], tip) -> dict | No
                 otg.update(inp, out)
                 out.pass_to_input(inp)
                 t3 = _clock()
+                # What the loop needs of it: the new state as Python floats (Smoother.step
+                # returns it); the update alone leaves it inside Ruckig.
+                out.new_position, out.new_velocity, out.new_acceleration
+                t4 = _clock()
                 s_ns.append(t1 - t0)
                 r_ns.append(t3 - t2)
+                rs_ns.append(t4 - t2)
         finally:
             gc.enable()
-    rep_s = [v for v, c in zip(s_ns, replan) if c]
-    rep_r = [v for v, c in zip(r_ns, replan) if c]
-    res = {"ticks": len(s_ns), "replan_ticks": len(rep_s),
-           "smoothing_us": summarise(s_ns, 1e3), "ruckig_us": summarise(r_ns, 1e3),
-           "smoothing_replan_us": summarise(rep_s, 1e3), "ruckig_replan_us": summarise(rep_r, 1e3)}
-    res["ratio"] = {
-        "mean_all_ticks": res["smoothing_us"]["mean"] / res["ruckig_us"]["mean"],
-        "p99_all_ticks": res["smoothing_us"]["p99"] / res["ruckig_us"]["p99"],
-        "mean_replan_ticks": (res["smoothing_replan_us"]["mean"] / res["ruckig_replan_us"]["mean"]
-                              if rep_s else None),
-        "p99_replan_ticks": (res["smoothing_replan_us"]["p99"] / res["ruckig_replan_us"]["p99"]
-                             if rep_s else None),
-    }
+    res = {"ticks": len(s_ns), "replan_ticks": sum(replan)}
+    for key, values in (("smoothing", s_ns), ("ruckig", r_ns), ("ruckig_with_state", rs_ns)):
+        res[f"{key}_us"] = summarise(values, 1e3)
+        res[f"{key}_replan_us"] = summarise([v for v, c in zip(values, replan) if c], 1e3)
+    res["ratio"] = {ref: _ratios(res, ref) for ref in ("ruckig", "ruckig_with_state")}
     return res
+
+
+def _ratios(res: dict, ref: str) -> dict:
+    """Smoother over the Ruckig reference ``ref``: per-tick mean and p99, all ticks and replan ticks."""
+    s, r = res["smoothing_us"], res[f"{ref}_us"]
+    sr, rr = res["smoothing_replan_us"], res[f"{ref}_replan_us"]
+    return {"mean_all_ticks": s["mean"] / r["mean"], "p99_all_ticks": s["p99"] / r["p99"],
+            "mean_replan_ticks": sr["mean"] / rr["mean"] if sr["count"] else None,
+            "p99_replan_ticks": sr["p99"] / rr["p99"] if sr["count"] else None}
 
 
 # --------------------------------------------------------------------------- the bench
@@ -415,25 +426,40 @@ def run_bench(config_path: str, cycles: int, rates: tuple[str, ...] = RATES,
     with tempfile.TemporaryDirectory(prefix="bench-cycle-") as tmp:
         for label, cfg in configs.items():
             report["configs"][label] = bench_config(label, cfg, cycles, Path(tmp), names)
-    def worst(key):
-        return max(seq["null_bus"][key]["p99"] for c in report["configs"].values()
-                   for seq in c["sequences"].values())
-    ratios = [seq["ruckig"]["ratio"] for c in report["configs"].values()
-              for seq in c["sequences"].values() if seq["ruckig"] is not None]
-    report["targets"] = {
-        "total_p99_us_worst_null_bus": worst("total_us"),
-        "total_cpu_p99_us_worst_null_bus": worst("total_cpu_us"),
-        "total_p99_le_100_us": worst("total_us") <= TOTAL_P99_TARGET_US,
-        "total_cpu_p99_le_100_us": worst("total_cpu_us") <= TOTAL_P99_TARGET_US,
-        "smoothing_over_ruckig_mean_worst": max((r["mean_all_ticks"] for r in ratios), default=None),
-        "smoothing_over_ruckig_replan_mean_worst": max(
-            (r["mean_replan_ticks"] for r in ratios if r["mean_replan_ticks"] is not None), default=None),
-        "smoothing_within_3x_ruckig": (all(r["mean_all_ticks"] <= RUCKIG_RATIO_TARGET and (
-            r["mean_replan_ticks"] is None or r["mean_replan_ticks"] <= RUCKIG_RATIO_TARGET)
-            for r in ratios) if ratios else None),
-        "ratio_statistic": "per-tick mean over all ticks, and over replan ticks",
-    }
+    report["targets"] = _targets(report)
     return report
+
+
+def _targets(report: dict) -> dict:
+    """The issue's targets per command sequence, over every rate benched: total p99 <= 100 us
+    (null bus, wall and CPU time), and the smoother within 3x of Ruckig on the per-tick mean
+    (all ticks and replan ticks), against each Ruckig reference."""
+    out = {"ratio_statistic": "per-tick mean over all ticks, and over replan ticks",
+           "ruckig_references": {
+               "ruckig": "update + pass_to_input",
+               "ruckig_with_state": "update + pass_to_input + reading new_position, new_velocity, "
+                                    "new_acceleration (what Smoother.step returns)"},
+           "total_p99_le_100_us": {}, "smoothing_within_3x_ruckig": {}, "sequences": {}}
+    names = dict.fromkeys(n for c in report["configs"].values() for n in c["sequences"])
+    for name in names:
+        seqs = [c["sequences"][name] for c in report["configs"].values() if name in c["sequences"]]
+        wall = max(sq["null_bus"]["total_us"]["p99"] for sq in seqs)
+        cpu = max(sq["null_bus"]["total_cpu_us"]["p99"] for sq in seqs)
+        entry = {"total_p99_us_worst": wall, "total_cpu_p99_us_worst": cpu}
+        out["total_p99_le_100_us"][name] = wall <= TOTAL_P99_TARGET_US and cpu <= TOTAL_P99_TARGET_US
+        within = {}
+        for ref in out["ruckig_references"]:
+            ratios = [sq["ruckig"]["ratio"][ref] for sq in seqs if sq["ruckig"] is not None]
+            if not ratios:
+                continue
+            mean_all = max(r["mean_all_ticks"] for r in ratios)
+            replan = [r["mean_replan_ticks"] for r in ratios if r["mean_replan_ticks"] is not None]
+            entry[f"over_{ref}_mean_worst"] = mean_all
+            entry[f"over_{ref}_replan_mean_worst"] = max(replan, default=None)
+            within[ref] = mean_all <= RUCKIG_RATIO_TARGET and all(r <= RUCKIG_RATIO_TARGET for r in replan)
+        out["smoothing_within_3x_ruckig"][name] = within or None
+        out["sequences"][name] = entry
+    return out
 
 
 def format_report(report: dict) -> str:
@@ -450,24 +476,27 @@ def format_report(report: dict) -> str:
             r = seq["ruckig"]
             if r is not None:
                 lines.append(f"  smoother alone vs Ruckig 3-DoF velocity update, {r['ticks']} ticks "
-                             f"({r['replan_ticks']} replan):")
+                             f"({r['replan_ticks']} replan), mean / median / p99 us:")
                 for key, lab in (("", "all ticks"), ("_replan", "replan ticks")):
-                    s, k = r[f"smoothing{key}_us"], r[f"ruckig{key}_us"]
-                    if s["count"]:
-                        lines.append(f"    {lab:<13} smoother mean {s['mean']:6.2f} median {s['median']:6.2f} "
-                                     f"p99 {s['p99']:6.2f} | ruckig mean {k['mean']:6.2f} median "
-                                     f"{k['median']:6.2f} p99 {k['p99']:6.2f} us")
-                ra = r["ratio"]
-                lines.append(f"    ratio smoother/ruckig: mean {ra['mean_all_ticks']:.2f}x, p99 "
-                             f"{ra['p99_all_ticks']:.2f}x; replan mean "
-                             f"{ra['mean_replan_ticks'] or float('nan'):.2f}x, p99 "
-                             f"{ra['p99_replan_ticks'] or float('nan'):.2f}x")
+                    if not r[f"smoothing{key}_us"]["count"]:
+                        continue
+                    cells = []
+                    for name in ("smoothing", "ruckig", "ruckig_with_state"):
+                        st = r[f"{name}{key}_us"]
+                        cells.append(f"{name} {st['mean']:.2f} / {st['median']:.2f} / {st['p99']:.2f}")
+                    lines.append(f"    {lab:<13} " + " | ".join(cells))
+                for ref, ra in r["ratio"].items():
+                    lines.append(f"    smoother / {ref}: mean {ra['mean_all_ticks']:.2f}x, p99 "
+                                 f"{ra['p99_all_ticks']:.2f}x; replan mean "
+                                 f"{ra['mean_replan_ticks'] or float('nan'):.2f}x, p99 "
+                                 f"{ra['p99_replan_ticks'] or float('nan'):.2f}x")
     tg = report["targets"]
-    lines.append(f"\ntargets: total p99 (null bus, worst case) wall {tg['total_p99_us_worst_null_bus']:.1f} us, "
-                 f"CPU {tg['total_cpu_p99_us_worst_null_bus']:.1f} us <= {TOTAL_P99_TARGET_US:g}: "
-                 f"wall {tg['total_p99_le_100_us']}, CPU {tg['total_cpu_p99_le_100_us']}; smoothing within "
-                 f"{RUCKIG_RATIO_TARGET:g}x of Ruckig ({tg['ratio_statistic']}): "
-                 f"{tg['smoothing_within_3x_ruckig']}")
+    lines.append(f"\ntargets (worst over the rates benched; ratios: {tg['ratio_statistic']}):")
+    for name, entry in tg["sequences"].items():
+        lines.append(f"  {name}: total p99 wall {entry['total_p99_us_worst']:.1f} us, CPU "
+                     f"{entry['total_cpu_p99_us_worst']:.1f} us <= {TOTAL_P99_TARGET_US:g}: "
+                     f"{tg['total_p99_le_100_us'][name]}; smoother within {RUCKIG_RATIO_TARGET:g}x: "
+                     f"{tg['smoothing_within_3x_ruckig'][name]}")
     return "\n".join(lines)
 
 
