@@ -380,14 +380,19 @@ class Watchdog:
             limiting = self._shape_q4(smoother.q4, T, a_cmd) or limiting
         else:
             T[3] = 0.0
-        for i in range(4):
-            # A scaled target below the creep speed is rest, not a crawl.
-            if T[i] != c[i] and abs(T[i]) < (self._creep if i < 3 else self._creep4):
-                T[i] = 0.0
         scale = 1.0
+        targets = []
+        a_last = self._a_last
         for i in range(4):
-            if c[i] != 0.0:
-                scale = min(scale, T[i] / c[i])
+            t_i, c_i = T[i], c[i]
+            # A scaled target below the creep speed is rest, not a crawl.
+            if t_i != c_i and abs(t_i) < (self._creep if i < 3 else self._creep4):
+                t_i = 0.0
+            if c_i != 0.0 and t_i / c_i < scale:
+                scale = t_i / c_i
+            if t_i != 0.0:
+                a_last[i] = a_cmd[i]
+            targets.append((t_i, a_last[i]))
         scale = max(0.0, scale)
         if limiting is not None:
             if self.state is WatchdogState.RUNNING:
@@ -401,11 +406,6 @@ class Watchdog:
         elif self.state is WatchdogState.SLOWING:
             self.state = WatchdogState.RUNNING
             self._event(tick, "slowdown_end", "no boundary limits the command")
-        targets = []
-        for i in range(4):
-            if T[i] != 0.0:
-                self._a_last[i] = a_cmd[i]
-            targets.append((T[i], a_cmd[i] if T[i] != 0.0 else self._a_last[i]))
         return self._decision(tuple(targets), scale)
 
     def _decision(self, targets, scale: float) -> TargetDecision:
