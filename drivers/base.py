@@ -104,7 +104,10 @@ class AxisScale:
 
     def to_counts(self, q: float) -> int:
         """Target counts of position ``q`` (axis units); raises :class:`SetpointRefused`."""
-        if not isinstance(q, (int, float)) or isinstance(q, bool) or not math.isfinite(q):
+        # ``type(q) is float`` first: the loop's setpoints are plain floats, and the two
+        # isinstance checks cost more than the rest of the conversion.
+        if ((type(q) is not float and (not isinstance(q, (int, float)) or isinstance(q, bool)))
+                or not math.isfinite(q)):
             raise SetpointRefused(self.axis, self.node_id, q, "not a finite number")
         lo, hi = self.limits
         if not lo <= q <= hi:
@@ -114,7 +117,8 @@ class AxisScale:
 
     def velocity_to_counts(self, dq: float) -> int:
         """Velocity ``dq`` (axis units/s) as counts/s (0x60B1); raises :class:`SetpointRefused`."""
-        if not isinstance(dq, (int, float)) or isinstance(dq, bool) or not math.isfinite(dq):
+        if ((type(dq) is not float and (not isinstance(dq, (int, float)) or isinstance(dq, bool)))
+                or not math.isfinite(dq)):
             raise SetpointRefused(self.axis, self.node_id, dq, "velocity not a finite number")
         return self._checked(round(self.sign * dq * self.counts_per_unit), dq)
 
