@@ -43,7 +43,7 @@ import canopen
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from .base import (CW_DISABLE_VOLTAGE, CW_ENABLE_OPERATION, CW_FAULT_RESET, CW_QUICK_STOP,
-                   CW_SHUTDOWN, CW_SWITCH_ON, AxisFeedback, DriveError, DriveEvent,
+                   CW_SHUTDOWN, CW_SWITCH_ON, AxisFeedback, AxisScale, DriveError, DriveEvent,
                    DriveEventKind, DriveMonitor, Drives, PowerState, SetpointRefused,
                    axis_scales, describe_statusword, feedback_divisor, power_state)
 from .busload import master_heartbeat_every
@@ -391,10 +391,11 @@ class CiA402Drives(Drives):
             raise ValueError(f"write: expected {n} positions (and velocities), "
                              f"got {len(q)}{'' if dq is None else f' and {len(dq)}'}")
         try:
-            targets = [s.to_counts(v) for s, v in zip(self.scales, q)]
+            # map over the unbound methods: cheaper per cycle than a comprehension over zip.
+            targets = list(map(AxisScale.to_counts, self.scales, q))
             if self.velocity_feedforward:
                 velocities = ([0] * n if dq is None else
-                              [s.velocity_to_counts(v) for s, v in zip(self.scales, dq)])
+                              list(map(AxisScale.velocity_to_counts, self.scales, dq)))
         except SetpointRefused as exc:
             self.counters["setpoints_refused"] += 1
             self.monitor.event(DriveEventKind.LIMIT_REFUSED,
