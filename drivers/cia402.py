@@ -477,7 +477,8 @@ class CiA402Drives(Drives):
         return self.monitor.feedback(self._now)
 
     def poll_events(self, tick: int) -> list[DriveEvent]:
-        self._now = max(self._now, tick)
+        if tick > self._now:        # max(self._now, tick) without the builtin call, every cycle
+            self._now = tick
         self._process()
         self.monitor.check(tick)
         return self.monitor.take_events()
