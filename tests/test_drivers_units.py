@@ -3,6 +3,7 @@
 import dataclasses
 import math
 
+import numpy as np
 import pytest
 from hypothesis import given, strategies as st
 
@@ -50,6 +51,30 @@ def test_non_finite_or_non_number_refused(bad):
     s = AxisScale("q1", 1, 1000.0, 1, 0, (0.0, 100.0))
     with pytest.raises(SetpointRefused, match="axis q1 \\(node 1\\)"):
         s.to_counts(bad)
+
+
+class _Float(float):
+    """A float subclass: not the plain-float type the loop sends."""
+
+
+@pytest.mark.parametrize("value", [np.float64(12.5), _Float(12.5), 12.5, 12])
+def test_numbers_other_than_plain_floats_convert_like_floats(value):
+    # The conversion tests type(q) is float first; ints, numpy floats and float subclasses
+    # must still be accepted (bool is refused above).
+    s = AxisScale("q1", 1, 1000.0, -1, 5, (0.0, 100.0))
+    expected = -12495 if value == 12.5 else -11995      # round(-1 * q * 1000) + 5
+    assert s.to_counts(value) == expected
+    assert s.velocity_to_counts(value) == expected - 5
+
+
+@pytest.mark.parametrize("bad", [np.float64(math.nan), np.float64(-math.inf), _Float(math.inf),
+                                 np.bool_(True), False])
+def test_non_finite_subclasses_and_bools_refused_as_not_finite(bad):
+    s = AxisScale("q1", 1, 1000.0, 1, 0, WIDE)    # no limit to catch them instead
+    with pytest.raises(SetpointRefused, match="setpoint .* refused: not a finite number"):
+        s.to_counts(bad)
+    with pytest.raises(SetpointRefused, match="refused: velocity not a finite number"):
+        s.velocity_to_counts(bad)
 
 
 def test_joint_limits_refused_not_clamped():
