@@ -621,21 +621,31 @@ def check_bus_load(cfg: RobotConfig, key: str = "bus.bitrate") -> None:
 
 
 def config_warnings(cfg: RobotConfig) -> list[str]:
-    """Legal but noteworthy settings: level changes that a_max cannot make within dt."""
+    """Legal but noteworthy settings: level changes that a_max cannot make within dt.
+
+    Raises ConfigError for a level change that the smoother cannot plan at all (one that
+    would last longer than smoothing.MAX_TRANSITION_TICKS)."""
     out = []
     dt = cfg.timing.accel_time_s
-    channels = [("command", "mm/s", cfg.command.staircase)]
-    if cfg.command.twist_enabled:
-        channels.append(("command.twist", "rad/s", cfg.command.twist))
+    # Both channels are planned (the watchdog sizes its stop reach from both); only an
+    # enabled one is worth a warning.
+    channels = [("command", "mm/s", "mm_s", cfg.command.staircase, True),
+                ("command.twist", "rad/s", "rad_s", cfg.command.twist, cfg.command.twist_enabled)]
     # The smoother's own planner decides (one implementation of the transition rules);
     # imported here because smoothing imports this module.
     from .smoothing import plan_transition
 
-    for name, unit, st in channels:
+    for name, unit, key_unit, st, enabled in channels:
         for v_from, v_to, a_lim in level_transitions(st):
-            plan = plan_transition(v_from, 0.0, v_to, a_lim, cfg.timing.ticks_per_accel,
-                                   cfg.timing.setpoint_period_s)
-            if plan.stretched:
+            try:
+                plan = plan_transition(v_from, 0.0, v_to, a_lim, cfg.timing.ticks_per_accel,
+                                       cfg.timing.setpoint_period_s)
+            except ValueError as exc:
+                raise ConfigError(
+                    f"{cfg.source}: key '{name}.levels_{key_unit}': the change {v_from:g} -> {v_to:g} "
+                    f"{unit} cannot be planned ({exc}): expected levels the smoother can reach "
+                    f"with a_max_{key_unit}2") from None
+            if enabled and plan.stretched:
                 out.append(
                     f"{cfg.source}: {name}: the change {v_from:g} -> {v_to:g} {unit} cannot be made "
                     f"with a_max = {a_lim:g} and bounded jerk within dt = {dt:g} s (needs |dv| < {a_lim * dt:g} {unit}); "

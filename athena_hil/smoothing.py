@@ -36,6 +36,9 @@ _FEASIBLE_MARGIN = 1e-12
 V_REST = 1e-6
 # Jerk of stretched transitions, in units of a_lim / dt (see module docstring).
 STRETCH_JERK_FACTOR = 4.0
+# Longest transition planned (ticks; 11.6 days at 100 Hz): a velocity change that would take
+# longer is refused, not planned (absurd inputs would otherwise loop for ever).
+MAX_TRANSITION_TICKS = 10**8
 
 
 @dataclass(frozen=True)
@@ -140,23 +143,27 @@ def plan_transition(v0: float, a0: float, v_target: float, a_lim: float,
 
 def _solve(v0: float, a0: float, v_target: float, a_lim: float, accel_ticks: int, period_s: float):
     """The plan as a plain tuple (the smoother's hot path skips the dataclass)."""
-    a_lim = max(a_lim, abs(a0))
+    abs_a0 = abs(a0)
+    if abs_a0 > a_lim:          # max(a_lim, |a0|) without the call
+        a_lim = abs_a0
     if not a_lim > 0.0:
         raise ValueError(f"transition {v0} -> {v_target}: acceleration limit {a_lim}, expected > 0")
     dv = v_target - v0
     if dv == 0.0 and a0 == 0.0:
         return a_lim, 0, 0.0, "none", 0.0, 0.0, 0.0, 0.0, 0.0, (), 0.0
-    dt = accel_ticks * period_s
+    T = dt = accel_ticks * period_s
     ticks = accel_ticks
-    T = dt
     s = 1.0 if dv >= 0.5 * a0 * T else -1.0
-    kind = None
     if s * dv >= a_lim * T * (1.0 - _FEASIBLE_MARGIN):
         kind = "stretched"
         j_cap = STRETCH_JERK_FACTOR * a_lim / dt
         an, dvn = s * a0, s * dv
         # Eq. 8 solved for T at jerk = j_cap; then verified (and extended) below.
         t_min = dvn / a_lim + (an * an - 2 * an * a_lim + 2 * a_lim * a_lim) / (2 * a_lim * j_cap)
+        if not t_min / period_s < MAX_TRANSITION_TICKS:
+            # Also the bound of the loop below: each pass adds a tick, and T keeps changing.
+            raise ValueError(f"transition {v0} -> {v_target} at a_lim {a_lim}: it would last "
+                             f"{t_min:.6g} s, more than {MAX_TRANSITION_TICKS} ticks of {period_s} s")
         ticks = max(accel_ticks + 1, math.ceil(t_min / period_s - 1e-9))
         while True:
             T = ticks * period_s
@@ -166,10 +173,9 @@ def _solve(v0: float, a0: float, v_target: float, a_lim: float, accel_ticks: int
                 if shape[4] <= j_cap * (1.0 + 1e-9):
                     break
             ticks += 1
+        peak_n, t_up, t_const, t_down, jerk, _ = shape
     else:
-        shape = _shape(s * a0, s * dv, a_lim, T)
-    peak_n, t_up, t_const, t_down, jerk, saturated = shape
-    if kind is None:
+        peak_n, t_up, t_const, t_down, jerk, saturated = _shape(s * a0, s * dv, a_lim, T)
         kind = ("eq8" if a0 != 0.0 else "eq7") if saturated else "no-hold"
     peak = s * peak_n
 

@@ -133,6 +133,18 @@ def test_levels_and_breakpoints_strictly_increasing(raw, key, value):
              "strictly increasing")
 
 
+@pytest.mark.parametrize("section,key", [("command", "levels_mm_s"),
+                                         ("command.twist", "levels_rad_s")])   # twist is off here
+def test_levels_the_smoother_cannot_plan_are_refused_not_hung(raw, section, key):
+    """Finite but absurd levels (1e300) used to loop for ever in the stretched-transition
+    planner (config check, watchdog set-up); now the level key is named."""
+    def edit(d):
+        sec = d["command"] if section == "command" else d["command"]["twist"]
+        sec[key] = [1e300, 2e300]
+    assert raw["command"]["twist"]["enabled"] is False
+    _refused(raw, edit, f"{section}.{key}", "cannot be planned", "ticks")
+
+
 def test_breakpoint_beyond_full_deflection(raw):
     _refused(raw, lambda d: d["command"].__setitem__("breakpoints", [0.1, 1.2]),
              "command.breakpoints", "(0, 1]")

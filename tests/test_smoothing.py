@@ -393,3 +393,19 @@ def test_plan_key_and_excursion_agree_with_the_plan():
     for _ in range(N_DT):
         ax.step()
     assert (ax.plan_key, ax.in_transition) == (None, False)       # cruising at the target
+
+
+@pytest.mark.parametrize("v_target", [1e300, -1e300, 1e12])
+def test_a_transition_too_long_to_plan_is_refused(v_target):
+    """A finite but absurd velocity change is refused (it used to loop for ever); the limit is
+    MAX_TRANSITION_TICKS, far beyond any stretched level change of a real config."""
+    from athena_hil.smoothing import MAX_TRANSITION_TICKS
+    with pytest.raises(ValueError, match="would last .* more than"):
+        plan_transition(0.0, 0.0, v_target, 30.0, N_DT, T_S)
+    ax = AxisSmoother(0.0, N_DT, T_S)
+    with pytest.raises(ValueError, match="would last"):
+        ax.set_target(v_target, 30.0)
+    assert (ax.target, ax.v, ax.at_rest) == (0.0, 0.0, True)      # nothing changed
+    # a large change well inside the limit (500 s) is still planned, stretched
+    plan = plan_transition(0.0, 0.0, 15000.0, 30.0, N_DT, T_S)
+    assert plan.stretched and 15000.0 / 30.0 / T_S <= plan.ticks < MAX_TRANSITION_TICKS
