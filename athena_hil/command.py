@@ -62,6 +62,7 @@ class MappedCommand:
 
 
 _REST = AxisCommand(0.0, 0.0, 0)
+_NO_FLAGS = (False, False, False, False)
 
 
 class _Channel:
@@ -124,10 +125,16 @@ class CommandMapper:
         n = len(deflection)
         if n not in (3, 4):
             raise ValueError(f"deflection: found {n} values, expected 3 (x, y, z) or 4 (x, y, z, twist)")
+        values = (*deflection, 0.0) if n == 3 else deflection
+        d0, d1, d2, d3 = values
+        # The loop's usual sample: four plain floats in [-1, 1] (NaN fails the comparisons).
+        if (type(d0) is float and type(d1) is float and type(d2) is float and type(d3) is float
+                and -1.0 <= d0 <= 1.0 and -1.0 <= d1 <= 1.0 and -1.0 <= d2 <= 1.0 and -1.0 <= d3 <= 1.0):
+            return self._command(values, _NO_FLAGS, _NO_FLAGS)
         clean = []
         clamped = []
         bad = []
-        for raw in (tuple(deflection) + (0.0,)) if n == 3 else deflection:
+        for raw in values:
             # A string or bool is not a reading; numpy scalars are numbers.Real.  A plain float
             # (every sample of the loop) skips the ABC check, the slow part of this method.
             if type(raw) is float:
@@ -148,10 +155,13 @@ class CommandMapper:
             else:
                 clamped.append(False)
             clean.append(d)
+        return self._command(clean, tuple(clamped), tuple(bad))
+
+    def _command(self, clean: Sequence[float], clamped: tuple, bad: tuple) -> MappedCommand:
         ch = self._channels
         twist = self._twist.map(clean[3]) if self.config.twist_enabled else _REST
         axes = (ch[0].map(clean[0]), ch[1].map(clean[1]), ch[2].map(clean[2]), twist)
-        return MappedCommand(axes, tuple(clamped), tuple(bad))
+        return MappedCommand(axes, clamped, bad)
 
     @property
     def levels(self) -> tuple[int, int, int, int]:

@@ -139,3 +139,19 @@ def test_twist_value_is_still_checked_when_disabled(cfg):
 def test_wrong_length_is_an_error(cfg):
     with pytest.raises(ValueError, match="found 2 values"):
         CommandMapper(cfg.command).map([0.1, 0.2])
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(*[st.one_of(st.floats(-1.0, 1.0), st.floats(allow_nan=True, allow_infinity=True))
+                            for _ in range(4)]), min_size=1, max_size=30),
+       st.booleans())
+def test_plain_float_samples_map_as_numbers_of_any_other_type_do(cfg, samples, twist):
+    """Plain floats in [-1, 1] take a shortcut past the per-value checks; numpy float64 (a
+    float subclass) takes the full path: both give the same commands, flags and counts."""
+    import numpy as np
+    cfg = dataclasses.replace(cfg, command=dataclasses.replace(cfg.command, twist_enabled=twist))
+    plain, numpy_fed = CommandMapper(cfg.command), CommandMapper(cfg.command)
+    for sample in samples:
+        assert plain.map(sample) == numpy_fed.map(tuple(np.float64(v) for v in sample))
+        assert plain.map(sample[:3]) == numpy_fed.map(tuple(np.float64(v) for v in sample[:3]))
+    assert (plain.clamped_count, plain.nan_count) == (numpy_fed.clamped_count, numpy_fed.nan_count)
