@@ -48,7 +48,9 @@ STRETCH_JERK_FACTOR * a_max / dt as max_jerk): per tick, all ticks and replan
 ticks (a target changed) separately, against two Ruckig references: ``ruckig``,
 the update alone (``update`` + ``pass_to_input``), and ``ruckig_with_state``,
 the update plus reading its new position, velocity and acceleration, which a
-loop must do to use it and which ``Smoother.step`` returns.  Ruckig is the
+loop must do to use it and which ``Smoother.step`` returns.  Each gets a target
+when it changes (Ruckig keeps its input parameters, the smoother its targets),
+so neither is charged a hand-over on the other ticks.  Ruckig is the
 optional ``bench`` extra (``pip install -e '.[bench]'``); without it that part
 is left out.
 
@@ -308,11 +310,17 @@ def smoother_vs_ruckig(cfg: RobotConfig, targets: list[tuple], tip, passes: int)
     t = cfg.timing
     a_low = min(cfg.command.staircase.a_max)
     v_cap = [cfg.command.staircase.levels[-1] * 2.0] * 3
-    replan, prev = [], None
+    # A new target goes to each when it changes: Ruckig keeps its input parameters, the
+    # smoother its targets (set_targets with the same targets changes nothing), so neither
+    # pays for a hand-over on the other ticks.  Ruckig has x, y, z; the smoother also twist.
+    replan, retarget, prev, prev_all = [], [], None, None
     for tg in targets:
         v = tuple(v for v, _ in tg[:3])
         replan.append(v != prev)
         prev = v
+        v_all = tuple(v for v, _ in tg)
+        retarget.append(v_all != prev_all)
+        prev_all = v_all
     runs = {"smoothing": [], "ruckig": [], "ruckig_with_state": []}
     for _ in range(max(2, passes)):
         otg = ruckig.Ruckig(3, t.setpoint_period_s)
@@ -328,9 +336,10 @@ def smoother_vs_ruckig(cfg: RobotConfig, targets: list[tuple], tip, passes: int)
         s_ns, r_ns, rs_ns = [], [], []
         gc.disable()
         try:
-            for tg, changed in zip(targets, replan):
+            for tg, changed, new_target in zip(targets, replan, retarget):
                 t0 = _clock()
-                sm.set_targets(tg)
+                if new_target:
+                    sm.set_targets(tg)
                 sm.step()
                 t1 = _clock()
                 if changed:
