@@ -57,3 +57,8 @@ def test_bench_reports_every_stage_for_both_configs_and_buses(capsys):
         assert entry["total_p99_us_worst_raw"] == max(c["total_us"]["p99"] for c in cases)
         assert targets["total_p99_le_100_us"][name] == (
             entry["total_p99_us_worst"] <= 100.0 and entry["total_cpu_p99_us_worst"] <= 100.0)
+        within = targets["smoothing_within_3x_ruckig"][name]
+        if within is not None:
+            for ref, verdict in within.items():
+                assert verdict["all_ticks"] == (entry[f"over_{ref}_mean_worst"] <= 3.0)
+                assert verdict["replan_ticks"] == (entry[f"over_{ref}_replan_mean_worst"] <= 3.0)

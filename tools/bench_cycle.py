@@ -486,7 +486,8 @@ def _targets(report: dict) -> dict:
             replan = [r["mean_replan_ticks"] for r in ratios if r["mean_replan_ticks"] is not None]
             entry[f"over_{ref}_mean_worst"] = mean_all
             entry[f"over_{ref}_replan_mean_worst"] = max(replan, default=None)
-            within[ref] = mean_all <= RUCKIG_RATIO_TARGET and all(r <= RUCKIG_RATIO_TARGET for r in replan)
+            within[ref] = {"all_ticks": mean_all <= RUCKIG_RATIO_TARGET,
+                           "replan_ticks": all(r <= RUCKIG_RATIO_TARGET for r in replan)}
         out["smoothing_within_3x_ruckig"][name] = within or None
         out["sequences"][name] = entry
     return out
