@@ -367,6 +367,9 @@ def test_copy_from_continues_exactly_like_the_original(changes, extra_ticks):
         ax.step()
     copy = AxisSmoother(-50.0, N_DT, T_S)
     copy.copy_from(ax)
+    if ax.in_transition:      # every slot, so a slot added later cannot be left out silently
+        for name in AxisSmoother.__slots__:
+            assert getattr(copy, name) == getattr(ax, name), name
     assert copy.plan_key == ax.plan_key
     assert copy.plan_excursion() == ax.plan_excursion()
     for _ in range(N_DT * 3):
