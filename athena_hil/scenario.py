@@ -191,10 +191,7 @@ def deflection_at_tick(scenario: Scenario, tick: int, period_s: float,
     Event i applies from tick ``round(time_s / period_s)`` until the next event
     applies; before the first event the deflection is zero.  If two events round
     to the same tick, the later one wins.  ``ticks``: :func:`event_ticks` of the
-    scenario at ``period_s``, for a caller that samples it every cycle.
+    scenario at ``period_s``, computed once by a caller that samples it every cycle.
     """
-    if ticks is None:
-        i = bisect.bisect_right(scenario.events, tick, key=lambda e: event_tick(e, period_s))
-    else:
-        i = bisect.bisect_right(ticks, tick)
+    i = bisect.bisect_right(event_ticks(scenario, period_s) if ticks is None else ticks, tick)
     return scenario.events[i - 1].deflection if i else (0.0, 0.0, 0.0, 0.0)
