@@ -10,6 +10,7 @@ that a_max cannot make within dt) are returned as warnings.
 from __future__ import annotations
 
 import dataclasses
+import importlib.resources
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,8 +18,8 @@ from typing import Any, Mapping, Sequence
 
 import yaml
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
-CONFIG_DIR = REPO_ROOT / "config"
+# The shipped robot files (the repository's config/, installed as athena_hil.defaults).
+CONFIG_DIR = Path(str(importlib.resources.files("athena_hil.defaults")))
 DEFAULT_CONFIG_PATH = CONFIG_DIR / "robot.yaml"
 
 AXIS_NAMES = ("q1", "q2", "q3", "q4")
@@ -609,7 +610,7 @@ def parse_config(data: Any, source: str = "<config>") -> RobotConfig:
 
 def check_bus_load(cfg: RobotConfig, key: str = "bus.bitrate") -> None:
     """Refuse a configuration whose worst-case cyclic CAN traffic exceeds 80 % of the bitrate."""
-    from drivers.busload import REFUSE_FRACTION, config_bus_load
+    from athena_hil.drivers.busload import REFUSE_FRACTION, config_bus_load
 
     load = config_bus_load(cfg)
     if load.fraction > REFUSE_FRACTION:
@@ -633,7 +634,7 @@ def config_warnings(cfg: RobotConfig) -> list[str]:
                 ("command.twist", "rad/s", "rad_s", cfg.command.twist, cfg.command.twist_enabled)]
     # The smoother's own planner decides (one implementation of the transition rules);
     # imported here because smoothing imports this module.
-    from .smoothing import plan_transition
+    from athena_hil.core.smoothing import plan_transition
 
     for name, unit, key_unit, st, enabled in channels:
         for v_from, v_to, a_lim in level_transitions(st):
@@ -650,7 +651,7 @@ def config_warnings(cfg: RobotConfig) -> list[str]:
                     f"{cfg.source}: {name}: the change {v_from:g} -> {v_to:g} {unit} cannot be made "
                     f"with a_max = {a_lim:g} and bounded jerk within dt = {dt:g} s (needs |dv| < {a_lim * dt:g} {unit}); "
                     f"the smoother stretches that transition to {plan.ticks} ticks ({plan.duration_s:g} s)")
-    from drivers.busload import WARN_FRACTION, config_bus_load
+    from athena_hil.drivers.busload import WARN_FRACTION, config_bus_load
 
     load = config_bus_load(cfg)
     if load.fraction > WARN_FRACTION:

@@ -2,23 +2,23 @@
 
 from __future__ import annotations
 
-from .config import RobotConfig, level_transitions
+from athena_hil.config import RobotConfig, level_transitions
 
 
 def derived_values(cfg: RobotConfig) -> dict:
     """Sampling ratios, the worst-case bus load and the planned transition between every
     pair of levels.
 
-    The plans come from :func:`athena_hil.smoothing.plan_transition`, the same
+    The plans come from :func:`athena_hil.core.smoothing.plan_transition`, the same
     function the smoother runs, so this table is what the robot will do.
     """
-    from .smoothing import plan_transition
+    from athena_hil.core.smoothing import plan_transition
 
     t = cfg.timing
     channels = [("transitions", "mm", cfg.command.staircase)]
     if cfg.command.twist_enabled:
         channels.append(("twist_transitions", "rad", cfg.command.twist))
-    from drivers.busload import config_bus_load
+    from athena_hil.drivers.busload import config_bus_load
 
     out = {
         "rate_hz": t.rate_hz,

@@ -9,7 +9,7 @@ from pathlib import Path
 import yaml
 
 from athena_hil import config as C
-from athena_hil.cli import main
+from athena_hil.cli.main import main
 
 
 def write_scenario(path: Path, events, duration_s: float, initial_tip_mm=None,

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from athena_hil.cli import EXIT_USAGE_ERROR, main
+from athena_hil.cli.main import EXIT_USAGE_ERROR, main
 
 CORPUS = Path(__file__).parent / "data" / "bad_configs"
 FILES = sorted(CORPUS.glob("*.yaml"))

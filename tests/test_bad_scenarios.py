@@ -14,8 +14,8 @@ from pathlib import Path
 
 import pytest
 
-from athena_hil.cli import EXIT_USAGE_ERROR, main
-from athena_hil.scenario import ScenarioError, load_scenario
+from athena_hil.cli.main import EXIT_USAGE_ERROR, main
+from athena_hil.inputs.scenario import ScenarioError, load_scenario
 
 CORPUS = Path(__file__).parent / "data" / "bad_scenarios"
 FILES = sorted(CORPUS.glob("*.yaml"))

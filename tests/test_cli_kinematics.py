@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from athena_hil.cli import EXIT_UNREACHABLE, main
+from athena_hil.cli.main import EXIT_UNREACHABLE, main
 
 Q0_DOC = (48.988, -194.657, 1.02783)   # kinematics.md at X0 = [200, 150, -100] mm
 

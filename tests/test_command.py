@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from athena_hil.command import AxisCommand, CommandMapper
+from athena_hil.core.command import AxisCommand, CommandMapper
 from athena_hil.config import load_config
 
 

@@ -10,7 +10,7 @@ import pytest
 import yaml
 
 from athena_hil import config as C
-from athena_hil.cli import main
+from athena_hil.cli.main import main
 
 
 @pytest.fixture(scope="module")

@@ -8,9 +8,9 @@ import can
 import pytest
 
 from athena_hil.config import load_config
-from drivers.base import DriveEventKind, FaultSpec, PowerState, power_state
-from drivers.cia402 import CiA402Drives
-from drivers.simulator import DriveSimulator, start_simulated_system
+from athena_hil.drivers.base import DriveEventKind, FaultSpec, PowerState, power_state
+from athena_hil.drivers.cia402 import CiA402Drives
+from athena_hil.drivers.simulator import DriveSimulator, start_simulated_system
 
 CFG = load_config()
 Q0 = (50.0, -200.0, 0.9, 0.0)
@@ -82,7 +82,7 @@ def test_socketcan_vcan0_master_and_simulator():
 
 
 def test_sim_drives_command_serves_a_master(capsys):
-    from athena_hil.cli import main
+    from athena_hil.cli.main import main
 
     channel = f"sim-drives-test-{time.monotonic_ns()}"
     master_bus = can.Bus(interface="virtual", channel=channel)    # before the simulator boots
@@ -107,7 +107,7 @@ def test_sim_drives_command_serves_a_master(capsys):
 
 
 def test_sim_drives_command_refuses_bad_fault(capsys):
-    from athena_hil.cli import main
+    from athena_hil.cli.main import main
 
     assert main(["sim-drives", "--interface", "virtual", "--fault", "emcy@1:9"]) == 2
     assert "node 9 is not a configured drive" in capsys.readouterr().err

@@ -12,9 +12,9 @@ import canopen
 import pytest
 
 from athena_hil.config import load_config
-from drivers.base import (DriveError, DriveEventKind, FaultSpec, PowerState, SetpointRefused,
+from athena_hil.drivers.base import (DriveError, DriveEventKind, FaultSpec, PowerState, SetpointRefused,
                           power_state)
-from drivers.simulator import start_simulated_system
+from athena_hil.drivers.simulator import start_simulated_system
 
 CFG = load_config()                       # 100 Hz, feedback every SYNC, heartbeat 0.1 s
 Q0 = (50.0, -200.0, 0.9, 0.0)

@@ -17,9 +17,9 @@ import can
 import pytest
 
 from athena_hil.config import ConfigError, DEFAULT_CONFIG_PATH, load_config, load_yaml_file, parse_config
-from drivers.base import DriveEventKind, PowerState, power_state
-from drivers.cia402 import CiA402Drives
-from drivers.simulator import DriveSimulator, start_simulated_system
+from athena_hil.drivers.base import DriveEventKind, PowerState, power_state
+from athena_hil.drivers.cia402 import CiA402Drives
+from athena_hil.drivers.simulator import DriveSimulator, start_simulated_system
 
 CFG = load_config()
 T_S = CFG.timing.setpoint_period_s

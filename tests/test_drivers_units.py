@@ -8,11 +8,11 @@ import pytest
 from hypothesis import given, strategies as st
 
 from athena_hil.config import ConfigError, load_config
-from drivers.base import (INT32_MAX, INT32_MIN, AxisScale, DriveError, DriveEventKind, FaultSpec,
+from athena_hil.drivers.base import (INT32_MAX, INT32_MIN, AxisScale, DriveError, DriveEventKind, FaultSpec,
                           PowerState, SetpointRefused, format_fault, parse_fault, power_state)
-from drivers.busload import bus_load, config_bus_load, feedback_divisor, frame_bits_worst_case
-from drivers.cia402 import interpolation_period_encoding
-from drivers.ideal import IdealDrives
+from athena_hil.drivers.busload import bus_load, config_bus_load, feedback_divisor, frame_bits_worst_case
+from athena_hil.drivers.cia402 import interpolation_period_encoding
+from athena_hil.drivers.ideal import IdealDrives
 
 CFG = load_config()
 WIDE = (-math.inf, math.inf)

@@ -12,7 +12,7 @@ import json
 
 import pytest
 
-from athena_hil import faultmatrix as fm
+from athena_hil.sim import faultmatrix as fm
 
 CTX = fm.Context()
 CASES = fm.all_cases(CTX)

@@ -10,19 +10,20 @@ from __future__ import annotations
 import csv
 import importlib.util
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from athena_hil.config import REPO_ROOT, load_config
-from athena_hil.kinematics import Kinematics
-from athena_hil.scenario import load_scenario
+from athena_hil.config import load_config
+from athena_hil.core.kinematics import Kinematics
+from athena_hil.inputs.scenario import load_scenario
 
 SUB = 100          # integration sub-steps per tick in the independent implementation
 
 
 def _tool():
-    spec = importlib.util.spec_from_file_location("paper_figures", REPO_ROOT / "tools" / "paper_figures.py")
+    spec = importlib.util.spec_from_file_location("paper_figures", Path(__file__).resolve().parents[1] / "tools" / "paper_figures.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod

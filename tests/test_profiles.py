@@ -8,7 +8,7 @@ import math
 import pytest
 
 from athena_hil import config as C
-from athena_hil.stats import analyse_run
+from athena_hil.analysis.stats import analyse_run
 from tests.e2e_helpers import column, rows, run_sim, summary, write_scenario
 
 PROFILE_DIR = C.CONFIG_DIR / "profiles"

@@ -32,9 +32,9 @@ from hypothesis import HealthCheck, Phase, example, given, settings
 from hypothesis import strategies as st
 
 from athena_hil.config import load_config
-from athena_hil.kinematics import Kinematics
-from athena_hil.watchdog import Watchdog
-from drivers.base import axis_scales
+from athena_hil.core.kinematics import Kinematics
+from athena_hil.core.watchdog import Watchdog
+from athena_hil.drivers.base import axis_scales
 from tests.e2e_helpers import rows, run_sim, summary, write_scenario
 
 CFG = load_config()

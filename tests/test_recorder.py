@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from athena_hil.recorder import (Recorder, RecorderError, StreamSpec, prepare_run_dir,
+from athena_hil.shell.recorder import (Recorder, RecorderError, StreamSpec, prepare_run_dir,
                                  read_csv_rows)
 
 
@@ -58,7 +58,7 @@ def test_sigkilled_run_keeps_rows_up_to_its_last_moments(tmp_path):
     run = tmp_path / "run"
     child = textwrap.dedent(f"""
         import time, sys
-        from athena_hil.recorder import Recorder, StreamSpec, prepare_run_dir
+        from athena_hil.shell.recorder import Recorder, StreamSpec, prepare_run_dir
         rec = Recorder(prepare_run_dir({str(run)!r}), [StreamSpec("t.csv", ("tick", "t_ns"))])
         print("ready", flush=True)
         k = 0

@@ -14,9 +14,9 @@ from pathlib import Path
 
 import pytest
 
-from athena_hil.cli import EXIT_USAGE_ERROR, main
-from athena_hil.recorder import Recorder, StreamSpec, prepare_run_dir, read_csv_rows
-from athena_hil.run import EXIT_RECORD_INCOMPLETE
+from athena_hil.cli.main import EXIT_USAGE_ERROR, main
+from athena_hil.shell.recorder import Recorder, StreamSpec, prepare_run_dir, read_csv_rows
+from athena_hil.shell.run import EXIT_RECORD_INCOMPLETE
 from tests.e2e_helpers import run_sim, write_scenario
 
 KILL_BOUND_NS = 100_000_000     # the bound: on disk up to 100 ms before the kill

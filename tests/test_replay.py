@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from athena_hil.cli import EXIT_USAGE_ERROR, main
+from athena_hil.cli.main import EXIT_USAGE_ERROR, main
 from tests.e2e_helpers import rows, run_sim
 
 # What a run writes before its first cycle (run.py); a killed run keeps only this summary.

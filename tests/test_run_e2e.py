@@ -15,11 +15,11 @@ import can
 import pytest
 
 from athena_hil import config as C
-from athena_hil.cli import main
-from athena_hil.faultmatrix import singularity_approach
-from athena_hil.kinematics import Kinematics
-from athena_hil.loop import TRAJECTORY
-from drivers.base import axis_scales
+from athena_hil.cli.main import main
+from athena_hil.sim.faultmatrix import singularity_approach
+from athena_hil.core.kinematics import Kinematics
+from athena_hil.shell.loop import TRAJECTORY
+from athena_hil.drivers.base import axis_scales
 from tests.e2e_helpers import column, rows, run_sim, summary, write_config, write_scenario
 
 CFG = C.load_config()
@@ -219,7 +219,7 @@ def test_each_drive_fault_stops_within_its_bound(tmp_path, fault, kind, bound_s)
 def test_frames_from_an_unknown_node_change_nothing(tmp_path, paper_run):
     """A foreign node on the bus (id 0x7F) talks during the run: its frames are counted and
     logged; the run is identical to the undisturbed one."""
-    from drivers import simulator as sim_mod
+    from athena_hil.drivers import simulator as sim_mod
 
     original = sim_mod.start_simulated_system
 

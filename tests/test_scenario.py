@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from athena_hil.scenario import (
+from athena_hil.inputs.scenario import (
     Scenario, ScenarioError, ScenarioEvent, deflection_at_tick, load_scenario, parse_scenario,
     resolve_scenario_path,
 )
@@ -121,7 +121,7 @@ def test_event_tick_rounds_to_nearest_at_1khz():
 def test_deflection_with_precomputed_event_ticks_is_the_same(tmp_path):
     """The sampling inputs pass event_ticks() once; the answer is deflection_at_tick's own,
     including events off the tick grid and two events on one tick (the later wins)."""
-    from athena_hil.scenario import event_ticks
+    from athena_hil.inputs.scenario import event_ticks
     s = parse_scenario({"name": "grid", "description": "off-grid and same-tick events",
                         "duration_s": 1.0,
                         "events": [{"time_s": 0.0104, "deflection": [0.1, 0, 0]},

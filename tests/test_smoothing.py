@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from athena_hil.config import load_config
-from athena_hil.smoothing import (
+from athena_hil.core.smoothing import (
     STRETCH_JERK_FACTOR, AxisSmoother, Smoother, max_speed_to_stop_within, plan_transition,
     stopping_distance,
 )
@@ -402,7 +402,7 @@ def test_plan_key_and_excursion_agree_with_the_plan():
 def test_a_transition_too_long_to_plan_is_refused(v_target):
     """A finite but absurd velocity change is refused (it used to loop for ever); the limit is
     MAX_TRANSITION_TICKS, far beyond any stretched level change of a real config."""
-    from athena_hil.smoothing import MAX_TRANSITION_TICKS
+    from athena_hil.core.smoothing import MAX_TRANSITION_TICKS
     with pytest.raises(ValueError, match="would last .* more than"):
         plan_transition(0.0, 0.0, v_target, 30.0, N_DT, T_S)
     ax = AxisSmoother(0.0, N_DT, T_S)

@@ -12,9 +12,9 @@ from pathlib import Path
 import can
 import pytest
 
-from athena_hil import cli
-from athena_hil import stats as stats_mod
-from athena_hil.stats import RunRecordError, analyse_run, summarise
+from athena_hil.cli import main as cli
+from athena_hil.analysis import stats as stats_mod
+from athena_hil.analysis.stats import RunRecordError, analyse_run, summarise
 
 REPO = Path(__file__).resolve().parents[1]
 PERIOD_NS = 10_000_000                       # t_s = 10 ms

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from athena_hil.timebase import FixedRateScheduler, MonotonicClock, SteppedClock
+from athena_hil.shell.timebase import FixedRateScheduler, MonotonicClock, SteppedClock
 
 PERIOD_NS = 1_000_000
 

@@ -16,13 +16,13 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from athena_hil.command import CommandMapper
+from athena_hil.core.command import CommandMapper
 from athena_hil.config import load_config
-from athena_hil.kinematics import Kinematics, NonFiniteInputError, UnreachableError
-from athena_hil.smoothing import Smoother
-from athena_hil.watchdog import (DRIVE_REACTIONS, StopKind, Watchdog, WatchdogState,
+from athena_hil.core.kinematics import Kinematics, NonFiniteInputError, UnreachableError
+from athena_hil.core.smoothing import Smoother
+from athena_hil.core.watchdog import (DRIVE_REACTIONS, StopKind, Watchdog, WatchdogState,
                                  drive_reaction)
-from drivers.base import DriveEvent, DriveEventKind
+from athena_hil.drivers.base import DriveEvent, DriveEventKind
 
 CFG = load_config()
 KIN = Kinematics.from_config(CFG)

@@ -3,7 +3,7 @@
 
     python3 tools/bench_cycle.py [--json] [--cycles 10000] [--config config/robot.yaml]
 
-What runs: the real :class:`athena_hil.loop.ControlLoop` with its real stages
+What runs: the real :class:`athena_hil.shell.loop.ControlLoop` with its real stages
 (scenario input, command mapping, watchdog, smoother, kinematics, CiA 402
 master, recorder writer process) on a stepped clock, so no cycle sleeps.  Each
 stage method is wrapped, on its instance, by a timer (``time.perf_counter_ns``);
@@ -25,7 +25,7 @@ the outer one.  Per cycle:
   it); ``total_cpu_us`` the same cycle on the thread's CPU clock (without the time
   other processes took the core); ``total_instrumented_us`` the run with the timers.
 
-Each with ``median`` and ``p99`` (and the rest of :func:`athena_hil.stats.summarise`).
+Each with ``median`` and ``p99`` (and the rest of :func:`athena_hil.analysis.stats.summarise`).
 It is run once more with a real python-can ``virtual`` bus: the master sends on
 it and the in-process drive simulator answers every SYNC on its own bus (the
 stepped mode of ``run --sim --fast``); the simulator's own processing is
@@ -75,16 +75,16 @@ from pathlib import Path
 import can
 
 from athena_hil.config import DEFAULT_CONFIG_PATH, RobotConfig, load_config
-from athena_hil.inputs import ScenarioInput
-from athena_hil.kinematics import Kinematics
-from athena_hil.loop import STREAMS, ControlLoop
-from athena_hil.recorder import Recorder
-from athena_hil.scenario import Scenario, ScenarioEvent, load_scenario
-from athena_hil.smoothing import STRETCH_JERK_FACTOR, Smoother
-from athena_hil.stats import summarise
-from athena_hil.timebase import FixedRateScheduler, SteppedClock
-from drivers.cia402 import CiA402Drives
-from drivers.simulator import start_simulated_system
+from athena_hil.inputs.sources import ScenarioInput
+from athena_hil.core.kinematics import Kinematics
+from athena_hil.shell.loop import STREAMS, ControlLoop
+from athena_hil.shell.recorder import Recorder
+from athena_hil.inputs.scenario import Scenario, ScenarioEvent, load_scenario
+from athena_hil.core.smoothing import STRETCH_JERK_FACTOR, Smoother
+from athena_hil.analysis.stats import summarise
+from athena_hil.shell.timebase import FixedRateScheduler, SteppedClock
+from athena_hil.drivers.cia402 import CiA402Drives
+from athena_hil.drivers.simulator import start_simulated_system
 
 STAGES = ("input_us", "poll_us", "watchdog_us", "smoothing_us", "kinematics_us", "encode_us",
           "record_us")

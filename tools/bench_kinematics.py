@@ -19,7 +19,7 @@ import time
 import numpy as np
 
 from athena_hil.config import DEFAULT_CONFIG_PATH, load_config
-from athena_hil.kinematics import Kinematics
+from athena_hil.core.kinematics import Kinematics
 
 
 def per_call_us(fn, calls: int, warmup: int = 2000) -> list[float]:

@@ -11,7 +11,7 @@ The implementation (and the definitions of the columns) is athena_hil/faultmatri
 
 import sys
 
-from athena_hil.faultmatrix import main
+from athena_hil.sim.faultmatrix import main
 
 if __name__ == "__main__":
     sys.exit(main())

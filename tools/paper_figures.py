@@ -18,11 +18,11 @@ import csv
 import sys
 from pathlib import Path
 
-from athena_hil.command import CommandMapper
+from athena_hil.core.command import CommandMapper
 from athena_hil.config import ConfigError, load_config
-from athena_hil.kinematics import Kinematics
-from athena_hil.scenario import ScenarioError, deflection_at_tick, load_scenario
-from athena_hil.smoothing import Smoother
+from athena_hil.core.kinematics import Kinematics
+from athena_hil.inputs.scenario import ScenarioError, deflection_at_tick, load_scenario
+from athena_hil.core.smoothing import Smoother
 
 COLUMNS = ("time_s", "x_mm", "y_mm", "z_mm", "vx_mm_s", "vy_mm_s", "vz_mm_s",
            "ax_mm_s2", "ay_mm_s2", "az_mm_s2", "q1_mm", "q2_mm", "q3_rad", "q4_rad",

@@ -9,7 +9,7 @@ The same as ``athena-hil stats RUN_DIR``; the logic lives in athena_hil/stats.py
 
 import sys
 
-from athena_hil.stats import main
+from athena_hil.analysis.stats import main
 
 if __name__ == "__main__":
     sys.exit(main())

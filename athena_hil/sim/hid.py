@@ -39,8 +39,8 @@ from pyspacemouse import (
     AxisConvention, SpaceMouseDevice, apply_axis_convention, get_device_specs,
 )
 
-from .inputs import InputError, SpaceMouseInput
-from .scenario import Scenario, deflection_at_tick, event_ticks
+from athena_hil.inputs.sources import InputError, SpaceMouseInput
+from athena_hil.inputs.scenario import Scenario, deflection_at_tick, event_ticks
 
 REPORT_TRANSLATION = 1
 REPORT_ROTATION = 2
@@ -229,7 +229,7 @@ def parse_hid_fault(text: str, t_s: float) -> HidFault:
 
 class SimulatedSpaceMouseInput(SpaceMouseInput):
     """A scenario played as the HID reports of a simulated space mouse, read by the real
-    :class:`~athena_hil.inputs.SpaceMouseInput` (drain, faults) and pyspacemouse's parser.
+    :class:`~athena_hil.inputs.sources.SpaceMouseInput` (drain, faults) and pyspacemouse's parser.
 
     Before each sample the device "sends" the reports of the ticks since the last one:
     one every :data:`REPORT_PERIOD_S` while the scripted deflection is not zero, and one

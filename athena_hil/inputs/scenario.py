@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-from .config import CONFIG_DIR, ConfigError, describe_value, load_yaml_file
+from athena_hil.config import CONFIG_DIR, ConfigError, describe_value, load_yaml_file
 
 SCENARIO_DIR = CONFIG_DIR / "scenarios"
 

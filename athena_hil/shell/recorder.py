@@ -76,7 +76,7 @@ class Recorder:
                            "streams": [[s.filename, list(s.columns)] for s in self.streams]})
         try:
             self._proc = subprocess.Popen(
-                [sys.executable, "-m", "athena_hil.recorder", spec, str(read_fd)],
+                [sys.executable, "-m", "athena_hil.shell.recorder", spec, str(read_fd)],
                 pass_fds=(read_fd,), stdout=subprocess.PIPE, stdin=subprocess.DEVNULL,
                 start_new_session=True)  # Ctrl-C goes to the loop, which then closes us
         finally:

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from numbers import Real
 from typing import Sequence
 
-from .config import CommandConfig, Staircase
+from athena_hil.config import CommandConfig, Staircase
 
 AXES = ("x", "y", "z", "twist")
 

@@ -49,7 +49,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
-from .recorder import RecorderError, read_csv_rows
+from athena_hil.shell.recorder import RecorderError, read_csv_rows
 
 TIMING_FILE = "timing.csv"
 SUMMARY_FILE = "summary.json"

@@ -18,13 +18,13 @@ from __future__ import annotations
 import abc
 import bisect
 import csv
+import importlib.resources
 import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from .config import REPO_ROOT
-from .scenario import Scenario, ScenarioError, deflection_at_tick, event_ticks, load_scenario
+from athena_hil.inputs.scenario import Scenario, ScenarioError, deflection_at_tick, event_ticks, load_scenario
 
 Deflection = tuple[float, float, float, float]
 ZERO_DEFLECTION: Deflection = (0.0, 0.0, 0.0, 0.0)
@@ -33,7 +33,7 @@ INPUT_KINDS = ("spacemouse", "scenario", "replay", "sim-spacemouse")
 DEFAULT_SCENARIO = "paper-table1"
 REPLAY_FILE_NAME = "trajectory.csv"
 REPLAY_COLUMNS = ("tick", "input_sampled", "in_x", "in_y", "in_z", "in_twist")
-UDEV_RULE = REPO_ROOT / "drivers" / "udev" / "99-3dconnexion.rules"
+UDEV_RULE = Path(str(importlib.resources.files("athena_hil.drivers"))) / "udev" / "99-3dconnexion.rules"
 # A device streams ~60-125 reports/s while deflected and the kernel buffers a few
 # dozen; more than this in one sample means a broken device or transport, and an
 # unbounded drain would stall the loop.
@@ -117,7 +117,7 @@ class _Opened:
 
 # --------------------------------------------------------------------------- scenario
 class ScenarioInput(_Opened, InputSource):
-    """A scripted scenario (``athena_hil.scenario``) sampled on the loop's ticks.
+    """A scripted scenario (``athena_hil.inputs.scenario``) sampled on the loop's ticks.
 
     The deflection at a tick is the scenario's own :func:`deflection_at_tick`.
     ``change_time_s`` is ``start_time_s`` plus ``time_s`` of the newest event,
@@ -466,7 +466,7 @@ def make_input(kind: str, *, scenario: str | None = None, cfg: Any,
     ``cfg.timing.setpoint_period_s``; the space-mouse timeout is
     ``cfg.watchdog.input_timeout_s``.  The space mouse is opened by ``open()``,
     not here.  'sim-spacemouse' plays the scenario as the HID reports of a simulated
-    device through the real space-mouse path (``athena_hil.hid_sim``), with ``hid_faults``.
+    device through the real space-mouse path (``athena_hil.sim.hid``), with ``hid_faults``.
     """
     if kind not in INPUT_KINDS:
         raise InputError(f"unknown input {kind!r}: expected one of {', '.join(INPUT_KINDS)}")
@@ -489,7 +489,7 @@ def make_input(kind: str, *, scenario: str | None = None, cfg: Any,
             raise InputError(str(exc)) from None
         if kind == "scenario":
             return ScenarioInput(script, period_s)
-        from .hid_sim import SimulatedSpaceMouseInput   # lazily: needs pyspacemouse
+        from athena_hil.sim.hid import SimulatedSpaceMouseInput   # lazily: needs pyspacemouse
 
         return SimulatedSpaceMouseInput(script, period_s=period_s,
                                         timeout_s=cfg.watchdog.input_timeout_s, faults=hid_faults)

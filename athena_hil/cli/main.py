@@ -15,8 +15,8 @@ import os
 import re
 import sys
 
-from . import config as config_mod
-from .config import ConfigError
+from athena_hil import config as config_mod
+from athena_hil.config import ConfigError
 
 EXIT_USAGE_ERROR = 2
 
@@ -34,7 +34,7 @@ def _add_check_config(sub: argparse._SubParsersAction) -> None:
 
 def _cmd_check_config(args: argparse.Namespace) -> int:
     cfg = config_mod.load_config(args.path)
-    from .derived import derived_values
+    from athena_hil.derived import derived_values
 
     report = {"config": config_mod.config_as_dict(cfg), "derived": derived_values(cfg)}
     if args.json:
@@ -64,7 +64,7 @@ def _print_tree(node, indent: int = 0) -> None:
 
 
 def _add_run(sub: argparse._SubParsersAction) -> None:
-    from .run import add_run_arguments
+    from athena_hil.shell.run import add_run_arguments
 
     p = sub.add_parser("run", help="run the bridge: --sim for simulated drives on a virtual CAN bus",
                        description="Run the control loop. With --sim: the in-process drive "
@@ -74,7 +74,7 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from .run import RunError, run_main
+    from athena_hil.shell.run import RunError, run_main
 
     try:
         return run_main(args)
@@ -123,7 +123,7 @@ def _add_ik(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_ik(args: argparse.Namespace) -> int:
-    from .kinematics import CONDITIONS, Kinematics
+    from athena_hil.core.kinematics import CONDITIONS, Kinematics
 
     kin = Kinematics.from_config(config_mod.load_config(args.config))
     tip = (args.x, args.y, args.z)
@@ -168,7 +168,7 @@ def _add_fk(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_fk(args: argparse.Namespace) -> int:
-    from .kinematics import FKError, Kinematics
+    from athena_hil.core.kinematics import FKError, Kinematics
 
     kin = Kinematics.from_config(config_mod.load_config(args.config))
     q = [args.q1, args.q2, args.q3]
@@ -212,8 +212,8 @@ def _add_sim_drives(sub: argparse._SubParsersAction) -> None:
 def _cmd_sim_drives(args: argparse.Namespace) -> int:
     import can
 
-    from drivers.base import parse_fault
-    from drivers.simulator import run_simulator
+    from athena_hil.drivers.base import parse_fault
+    from athena_hil.drivers.simulator import run_simulator
 
     cfg = config_mod.load_config(args.config)
     if args.rate_hz is not None:
@@ -241,7 +241,7 @@ def _cmd_sim_drives(args: argparse.Namespace) -> int:
 
 # --------------------------------------------------------------------------- stats
 def _add_stats(sub: argparse._SubParsersAction) -> None:
-    from . import stats
+    from athena_hil.analysis import stats
 
     p = sub.add_parser(
         "stats", help="timing-jitter and input-delay statistics of a recorded run",
@@ -253,7 +253,7 @@ def _add_stats(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_stats(args: argparse.Namespace) -> int:
-    from .stats import StatsError, run_stats
+    from athena_hil.analysis.stats import StatsError, run_stats
 
     try:
         return run_stats(args)

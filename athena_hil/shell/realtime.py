@@ -12,7 +12,7 @@ import ctypes.util
 import gc
 import os
 
-from .config import RealtimeConfig
+from athena_hil.config import RealtimeConfig
 
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
 

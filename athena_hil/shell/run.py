@@ -19,14 +19,14 @@ import sys
 import time
 from pathlib import Path
 
-from . import config as config_mod
-from .config import RobotConfig
-from .inputs import INPUT_KINDS, InputError, InputSource, make_input
-from .kinematics import FKError, Kinematics
-from .realtime import apply_realtime, restore_gc
-from .recorder import Recorder, RecorderError, prepare_run_dir
-from .scenario import ScenarioError
-from .timebase import FixedRateScheduler, MonotonicClock, SteppedClock
+from athena_hil import config as config_mod
+from athena_hil.config import RobotConfig
+from athena_hil.inputs.sources import INPUT_KINDS, InputError, InputSource, make_input
+from athena_hil.core.kinematics import FKError, Kinematics
+from athena_hil.shell.realtime import apply_realtime, restore_gc
+from athena_hil.shell.recorder import Recorder, RecorderError, prepare_run_dir
+from athena_hil.inputs.scenario import ScenarioError
+from athena_hil.shell.timebase import FixedRateScheduler, MonotonicClock, SteppedClock
 
 LOOP_FAULT_KINDS = ("overrun",)
 DEFAULT_RUNS_DIR = Path("runs")
@@ -80,7 +80,7 @@ def _duration_ticks(duration_s: float | None, cfg: RobotConfig) -> int | None:
 def _parse_faults(specs: list[str], cfg: RobotConfig, sim: bool):
     """Split --fault strings into simulator faults, faults of the loop itself and faults
     of the simulated space mouse."""
-    from drivers.base import parse_fault
+    from athena_hil.drivers.base import parse_fault
 
     drive_faults, loop_faults, hid_faults = [], [], []
     t_s = cfg.timing.setpoint_period_s
@@ -90,7 +90,7 @@ def _parse_faults(specs: list[str], cfg: RobotConfig, sim: bool):
             loop_faults.append(_parse_loop_fault(text, cfg))
             continue
         if kind.startswith("hid_"):
-            from .hid_sim import parse_hid_fault
+            from athena_hil.sim.hid import parse_hid_fault
 
             try:
                 hid_faults.append(parse_hid_fault(text, t_s))
@@ -109,7 +109,7 @@ def _parse_faults(specs: list[str], cfg: RobotConfig, sim: bool):
 def _parse_loop_fault(text: str, cfg: RobotConfig):
     """``overrun@TIME[=COUNT]``: COUNT cycles in a row (default: the watchdog's limit) each
     stall the loop for 3 periods."""
-    from .loop import LoopFault
+    from athena_hil.shell.loop import LoopFault
 
     rest = text.split("@", 1)[1] if "@" in text else ""
     at, _, count = rest.partition("=")
@@ -189,10 +189,10 @@ class _StatusLine:
 def _start_drives(args, cfg: RobotConfig, kin: Kinematics, scenario_tip, drive_faults, out: Path):
     """The drive system, configured and enabled; returns (drives, closer, measured q, the
     simulator's can.log writer or None)."""
-    from drivers.base import DriveError
+    from athena_hil.drivers.base import DriveError
 
     if args.sim:
-        from drivers.simulator import start_simulated_system
+        from athena_hil.drivers.simulator import start_simulated_system
 
         tip = args.sim_initial_tip or scenario_tip or cfg.initial_tip_mm
         source = ("--sim-initial-tip" if args.sim_initial_tip else
@@ -205,7 +205,7 @@ def _start_drives(args, cfg: RobotConfig, kin: Kinematics, scenario_tip, drive_f
         if scenario_tip and not args.sim_initial_tip:
             # A scenario's start tip is checked before any drive starts (a scripting error);
             # --sim-initial-tip stands for drives found elsewhere: the bumpless start refuses.
-            from .watchdog import Watchdog
+            from athena_hil.core.watchdog import Watchdog
 
             problems = Watchdog(cfg, kin).check_pose(tip, 0.0)
             if problems:
@@ -217,7 +217,7 @@ def _start_drives(args, cfg: RobotConfig, kin: Kinematics, scenario_tip, drive_f
             log_path=out / "can.log", stepped=args.fast)
         closer, can_log = handle.close, handle.log
     else:
-        from drivers.cia402 import CiA402Drives
+        from athena_hil.drivers.cia402 import CiA402Drives
 
         try:
             drives = CiA402Drives.from_config(cfg)
@@ -235,7 +235,7 @@ def _start_drives(args, cfg: RobotConfig, kin: Kinematics, scenario_tip, drive_f
 
 def bumpless_start(cfg: RobotConfig, kin: Kinematics, q_meas) -> tuple[float, float, float]:
     """The tip of the measured joint positions (FK); refuses poses outside reach or limits."""
-    from .watchdog import Watchdog
+    from athena_hil.core.watchdog import Watchdog
 
     q123 = [float(c) for c in q_meas[:3]]
     if not all(math.isfinite(c) for c in q_meas):
@@ -262,7 +262,7 @@ def run_main(args: argparse.Namespace) -> int:
     :class:`RunError` (exit 2 from the command line).
     """
     # The loop pulls in every stage; imported here so other subcommands start fast.
-    from .loop import STREAMS, ControlLoop
+    from athena_hil.shell.loop import STREAMS, ControlLoop
 
     cfg = config_mod.load_config(args.config)
     if args.rate_hz is not None:

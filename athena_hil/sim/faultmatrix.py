@@ -47,10 +47,10 @@ from typing import Callable, Sequence
 import can
 import yaml
 
-from . import config as config_mod
-from .kinematics import Kinematics
-from .loop import quick_stop_hold_ticks
-from .recorder import read_csv_rows
+from athena_hil import config as config_mod
+from athena_hil.core.kinematics import Kinematics
+from athena_hil.shell.loop import quick_stop_hold_ticks
+from athena_hil.shell.recorder import read_csv_rows
 
 XYZ = ("x", "y", "z")
 Q_COLUMNS = ("q1_mm", "q2_mm", "q3_rad", "q4_rad")
@@ -160,7 +160,7 @@ class Context:
     # -- runs
     def run(self, out: Path, *args: str) -> RunRecord:
         """``athena-hil run --sim --fast --out OUT ARGS`` in-process, output captured."""
-        from .cli import main
+        from athena_hil.cli.main import main
 
         err = io.StringIO()
         with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(err):
@@ -224,7 +224,7 @@ def _rpdo1(m: can.Message) -> tuple[int, int]:
 
 def measure_quick_stop(ctx: Context, log_path: Path) -> MeasuredStop | None:
     """None if no quick stop reached the bus (no RPDO1 with controlword 0x02)."""
-    from drivers.base import axis_scales
+    from athena_hil.drivers.base import axis_scales
 
     scales = axis_scales(ctx.cfg)
     nodes = [s.node_id for s in scales]
@@ -316,7 +316,7 @@ def _started(run: RunRecord, fails: list[str]) -> bool:
 
 def _check_nothing_after(ctx: Context, run: RunRecord, qs_row: int, fails: list[str]) -> None:
     """Bus-off: the last RPDO1 of each node on the bus enables operation at the held setpoint."""
-    from drivers.base import axis_scales
+    from athena_hil.drivers.base import axis_scales
 
     held = [float(run.traj[qs_row][c]) for c in Q_COLUMNS]
     last = {}
@@ -484,7 +484,7 @@ def _drive_fault_case(spec: str, kind: str, expected: str, event: str, bound: Ca
 
 
 def _stale_bound(ctx: Context) -> float:
-    from drivers.base import feedback_divisor
+    from athena_hil.drivers.base import feedback_divisor
     return (3 * feedback_divisor(ctx.cfg) + 2) * ctx.t_s
 
 
@@ -833,7 +833,7 @@ class DetSignFlipKinematics(Kinematics):
 
 @contextlib.contextmanager
 def _kinematics_class(cls):
-    from . import run as run_mod
+    from athena_hil.shell import run as run_mod
 
     saved = run_mod.Kinematics
     run_mod.Kinematics = cls
@@ -1096,7 +1096,7 @@ def _boundary_case(b: Boundary) -> Case:
                          f"(clearance {clear:.4g})")
         if dist[-1] > clear + 2.0 * max(1.0, clear):
             fails.append(f"ended {dist[-1]:.4g} from {b.name}: did not reach it")
-        from .watchdog import Watchdog
+        from athena_hil.core.watchdog import Watchdog
 
         wd = Watchdog(cfg_ctx.cfg, cfg_ctx.kin)
         end = _tips(rec)[-1]

@@ -32,7 +32,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .config import Geometry, KinematicsConfig, RobotConfig
+from athena_hil.config import Geometry, KinematicsConfig, RobotConfig
 
 # --------------------------------------------------------------------------- conditions
 #: Reachability conditions in evaluation order: margin name -> what fails when

@@ -22,16 +22,16 @@ import sys
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
-from drivers.base import SetpointRefused
+from athena_hil.drivers.base import SetpointRefused
 
-from .command import CommandMapper
-from .config import RobotConfig
-from .inputs import InputSample, InputSource
-from .kinematics import Kinematics, NonFiniteInputError, UnreachableError
-from .recorder import Recorder, StreamSpec
-from .smoothing import Smoother
-from .timebase import FixedRateScheduler
-from .watchdog import StopKind, Watchdog, WatchdogState
+from athena_hil.core.command import CommandMapper
+from athena_hil.config import RobotConfig
+from athena_hil.inputs.sources import InputSample, InputSource
+from athena_hil.core.kinematics import Kinematics, NonFiniteInputError, UnreachableError
+from athena_hil.shell.recorder import Recorder, StreamSpec
+from athena_hil.core.smoothing import Smoother
+from athena_hil.shell.timebase import FixedRateScheduler
+from athena_hil.core.watchdog import StopKind, Watchdog, WatchdogState
 
 TRAJECTORY = StreamSpec("trajectory.csv", (
     # the contract of DESIGN.md, in its order

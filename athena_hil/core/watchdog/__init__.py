@@ -36,12 +36,12 @@ from dataclasses import dataclass
 from functools import partial
 from typing import Sequence
 
-from drivers.base import DriveEvent, DriveEventKind
+from athena_hil.drivers.base import DriveEvent, DriveEventKind
 
-from .command import MappedCommand
-from .config import AXIS_NAMES, RobotConfig
-from .kinematics import JointState, Kinematics, UnreachableError
-from .smoothing import V_REST, AxisSmoother, Smoother, max_speed_to_stop_within, plan_transition
+from athena_hil.core.command import MappedCommand
+from athena_hil.config import AXIS_NAMES, RobotConfig
+from athena_hil.core.kinematics import JointState, Kinematics, UnreachableError
+from athena_hil.core.smoothing import V_REST, AxisSmoother, Smoother, max_speed_to_stop_within, plan_transition
 
 # Gradients are re-estimated when the tip has moved this far (max-norm, mm) from
 # where they were estimated; in between the margins are evaluated exactly and
