@@ -31,7 +31,7 @@ from athena_hil.core.kinematics import Kinematics, NonFiniteInputError, Unreacha
 from athena_hil.shell.recorder import Recorder, StreamSpec
 from athena_hil.core.smoothing import Smoother
 from athena_hil.shell.timebase import FixedRateScheduler
-from athena_hil.core.watchdog import StopKind, Watchdog, WatchdogState
+from athena_hil.core.watchdog import StopKind, Watchdog, WatchdogEvent, WatchdogState
 
 TRAJECTORY = StreamSpec("trajectory.csv", (
     # the contract of DESIGN.md, in its order
@@ -82,6 +82,7 @@ class RunResult:
     overruns: int = 0
     skipped_deadlines: int = 0
     stop_reason: str = ""
+    stop_event: WatchdogEvent | None = None    # the watchdog event that latched the stop
     final_tip_mm: tuple[float, float, float] = (math.nan,) * 3
     final_q: tuple[float, ...] = ()
     max_abs_accel_mm_s2: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -288,6 +289,7 @@ class ControlLoop:
         r.overruns = self.scheduler.overruns
         r.skipped_deadlines = self.scheduler.skipped_deadlines
         r.stop_reason = self.watchdog.stop_reason or "loop ended"
+        r.stop_event = self.watchdog.stop_event
         r.final_q = tuple(self.last_q)
         try:
             self.drives.disable()

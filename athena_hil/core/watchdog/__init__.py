@@ -108,6 +108,7 @@ class WatchdogEvent:
     tick: int
     kind: str
     detail: str
+    node_id: int | None = None   # the drive's node, for the events of a drive
 
 
 @dataclass(frozen=True, slots=True)
@@ -162,6 +163,7 @@ class Watchdog:
         self.state = WatchdogState.RUNNING
         self.stop_kind = StopKind.NONE
         self.stop_reason: str | None = None
+        self.stop_event: WatchdogEvent | None = None   # the event that latched the stop in force
         self.events: list[WatchdogEvent] = []
         self._pending: list[WatchdogEvent] = []
         self._new: list[WatchdogEvent] = []
@@ -258,18 +260,20 @@ class Watchdog:
         return _REACH_SAFETY * worst, ticks
 
     # ------------------------------------------------------------------ events and latches
-    def _event(self, tick: int, kind: str, detail: str) -> None:
-        ev = WatchdogEvent(tick, kind, detail)
+    def _event(self, tick: int, kind: str, detail: str, node_id: int | None = None) -> WatchdogEvent:
+        ev = WatchdogEvent(tick, kind, detail, node_id)
         self.events.append(ev)
         self._pending.append(ev)
         self._new.append(ev)
+        return ev
 
     def take_events(self) -> list[WatchdogEvent]:
         """The events since the last call (each event is returned once)."""
         out, self._pending = self._pending, []
         return out
 
-    def _latch(self, tick: int, kind: StopKind, event_kind: str, detail: str) -> None:
+    def _latch(self, tick: int, kind: StopKind, event_kind: str, detail: str,
+               node_id: int | None = None) -> None:
         """Record the event and enter the stop it calls for (a quick stop overrides a controlled one).
 
         Once stopping, a condition that persists (a joint speed, an input fault) is
@@ -279,12 +283,13 @@ class Watchdog:
         if self.state in _LATCHED and key in self._reported:
             return
         self._reported.add(key)
-        self._event(tick, event_kind, detail)
+        ev = self._event(tick, event_kind, detail, node_id)
         if kind is StopKind.NONE:
             return
         if kind is StopKind.QUICK:
             if self.state is not WatchdogState.QUICK_STOP:
                 self.stop_reason = self.stop_reason or f"{event_kind}: {detail}"
+                self.stop_event = self.stop_event or ev
                 self.state = WatchdogState.QUICK_STOP
                 self.stop_kind = StopKind.QUICK
             return
@@ -292,6 +297,7 @@ class Watchdog:
             self.state = WatchdogState.STOPPING
             self.stop_kind = StopKind.CONTROLLED
             self.stop_reason = f"{event_kind}: {detail}"
+            self.stop_event = ev
             self._stop_deadline = tick + self.stop_timeout_ticks
 
     def input_hygiene(self, tick: int, mapped) -> None:
@@ -342,7 +348,7 @@ class Watchdog:
             self._latch(tick, StopKind.QUICK, "non_finite", "smoother state " + ", ".join(bad))
 
         for ev in drive_events:
-            self._latch(tick, drive_reaction(ev.kind), f"drive_{ev.kind.value}", ev.detail)
+            self._latch(tick, drive_reaction(ev.kind), f"drive_{ev.kind.value}", ev.detail, ev.node_id)
         if input_fault is not None:
             self._latch(tick, StopKind.CONTROLLED, "input_fault", input_fault)
         n_over = self._n_over
