@@ -210,3 +210,23 @@ def test_without_matplotlib_the_csv_is_still_written(tmp_path, monkeypatch, caps
 def test_bad_scenario_is_a_clean_error(tmp_path, capsys):
     assert _tool().main(["--out", str(tmp_path), "--scenario", "no-such-scenario"]) == 2
     assert "unknown scenario" in capsys.readouterr().err
+
+
+def test_figures_of_a_recorded_run_are_titled_by_its_scenario(tmp_path):
+    """--run draws a run directory's trajectory (here a stepped simulated run) and titles it."""
+    pytest.importorskip("matplotlib")
+    from athena_hil.cli.main import main as cli_main
+    run = tmp_path / "run"
+    assert cli_main(["run", "--sim", "--fast", "--duration", "0.5", "--out", str(run)]) == 0
+    tool = _tool()
+    rows, name = tool.read_run(run)
+    assert len(rows) == 51 and rows[0]["tick"] == 0.0
+    assert "paper-table1" in name
+    assert tool.main(["--run", str(run)]) == 0
+    for fig in ("fig3_tip.png", "fig4_joints.png"):
+        assert (run / fig).stat().st_size > 1000
+
+
+def test_a_run_directory_without_a_trajectory_is_a_clean_error(tmp_path, capsys):
+    assert _tool().main(["--run", str(tmp_path)]) == 2
+    assert "trajectory.csv" in capsys.readouterr().err
