@@ -3,27 +3,29 @@
 
     python3 tools/bench_cycle.py [--json] [--cycles 10000] [--config config/robot.yaml]
 
-What runs: the real :class:`athena_hil.shell.loop.ControlLoop` with its real stages
-(scenario input, command mapping, watchdog, smoother, kinematics, CiA 402
-master, recorder writer process) on a stepped clock, so no cycle sleeps.  Each
-stage method is wrapped, on its instance, by a timer (``time.perf_counter_ns``);
-a stage called from inside another (the watchdog's own IKM calls) counts for
-the outer one.  Per cycle:
+What runs: the real :class:`athena_hil.shell.loop.ControlLoop` stepping the core's
+:class:`athena_hil.core.cycle.Cycle` with its real stages (scenario input, command
+mapping, watchdog, smoother, kinematics, CiA 402 master, recorder writer process)
+on a stepped clock, so no cycle sleeps.  The stages are timed through the loop's
+own stage probe (``ControlLoop(probe=...)``, called after each stage with its name;
+``time.perf_counter_ns``): the watchdog's own IKM calls count for the watchdog.
+Per cycle:
 
-- ``input_us``: ``inputs.sample`` + ``CommandMapper.map`` (every u-th tick);
+- ``input_us``: ``inputs.sample`` (every u-th tick);
 - ``poll_us``: ``drives.poll_events`` (the receive queue and the drive monitor);
+- ``command_us``: ``CommandMapper.map`` and the watchdog's input hygiene (every u-th tick);
 - ``watchdog_us``: ``Watchdog.scale_targets`` + ``Watchdog.check_joints``;
 - ``smoothing_us``: ``Smoother.set_targets`` + ``Smoother.step``;
-- ``kinematics_us``: the loop's ``Kinematics.joint_state`` (IK + A + Adot);
+- ``kinematics_us``: the cycle's ``Kinematics.joint_state`` (IK + A + Adot);
 - ``encode_us``: ``CiA402Drives.write`` (limits, counts, int32 checks, PDO
   packing, the drive monitor) with a bus whose ``send`` is a no-op -- the one
   stand-in, so no bus I/O is timed;
-- ``record_us``: ``Recorder.queue`` per row (pickle) + ``Recorder.flush`` (one
+- ``record_us``: the rows built and queued (pickle) + ``Recorder.flush`` (one
   non-blocking pipe write per cycle);
 - ``total_us``: wake-up to the next sleep, from a second run of the same
-  sequence WITHOUT the stage timers (their own cost, ~0.1 us per call, is not in
+  sequence WITHOUT the probe (its own cost, ~0.1 us per call, is not in
   it); ``total_cpu_us`` the same cycle on the thread's CPU clock (without the time
-  other processes took the core); ``total_instrumented_us`` the run with the timers.
+  other processes took the core); ``total_instrumented_us`` the run with the probe.
 
 Each with ``median`` and ``p99`` (and the rest of :func:`athena_hil.analysis.stats.summarise`).
 It is run once more with a real python-can ``virtual`` bus: the master sends on
@@ -33,12 +35,12 @@ excluded from every figure, so ``encode_us`` there is the master's write
 including the virtual bus's send (python-can copies the frame for the one
 receiver) and ``poll_us`` includes decoding the feedback TPDOs.
 
-Two command sequences: ``table1`` (the seed's Table 1 scenario repeated, every
+Two command sequences: ``table1`` (the paper's Table 1 scenario repeated, every
 other repetition mirrored so the tip stays in the workspace) and ``boundary``
 (pushing into the corner where the IKM boundary E3, q3_max, l_ins_max and
 det(A) meet, sliding along it, backing off: the watchdog's slow path, its IKM
 rest-point checks and gradient refreshes).  Two configurations: the one given
-(default the seed's 100 Hz) and the same at 1 kHz (``--rate-hz 1000``).
+(default the paper's 100 Hz) and the same at 1 kHz (``--rate-hz 1000``).
 
 Beside it: the smoother alone on the same target sequence (the targets the
 watchdog fed it, per tick) against Ruckig's 3-DoF velocity-interface update
@@ -54,7 +56,7 @@ so neither is charged a hand-over on the other ticks.  Ruckig is the
 optional ``bench`` extra (``pip install -e '.[bench]'``); without it that part
 is left out.
 
-Targets (issue 6), reported per command sequence over the rates benched: total
+Targets, reported per command sequence over the rates benched: total
 compute p99 <= 100 us (wall and CPU); smoothing within 3x of Ruckig, compared
 on the per-tick MEAN over all ticks and on replan ticks, against each reference
 (p99 ratios are printed too).  Figures depend on the machine and its load.
@@ -77,7 +79,8 @@ import can
 from athena_hil.config import DEFAULT_CONFIG_PATH, RobotConfig, load_config
 from athena_hil.inputs.sources import ScenarioInput
 from athena_hil.core.kinematics import Kinematics
-from athena_hil.shell.loop import STREAMS, ControlLoop
+from athena_hil.shell.loop import ControlLoop
+from athena_hil.shell.records import STREAMS
 from athena_hil.shell.recorder import Recorder
 from athena_hil.inputs.scenario import Scenario, ScenarioEvent, load_scenario
 from athena_hil.core.smoothing import STRETCH_JERK_FACTOR, Smoother
@@ -86,8 +89,8 @@ from athena_hil.shell.timebase import FixedRateScheduler, SteppedClock
 from athena_hil.drivers.cia402 import CiA402Drives
 from athena_hil.drivers.simulator import start_simulated_system
 
-STAGES = ("input_us", "poll_us", "watchdog_us", "smoothing_us", "kinematics_us", "encode_us",
-          "record_us")
+STAGES = ("input_us", "poll_us", "command_us", "watchdog_us", "smoothing_us", "kinematics_us",
+          "encode_us", "record_us")
 SEQUENCES = ("table1", "boundary")
 RATES = ("config", "1khz")
 TOTAL_P99_TARGET_US = 100.0
@@ -119,7 +122,7 @@ class NullBus(can.BusABC):
 
 # --------------------------------------------------------------------------- command sequences
 def table1_sequence(cycles: int, t_s: float) -> Scenario:
-    """The seed's Table 1 repeated every duration_s, mirrored on odd repetitions."""
+    """The paper's Table 1 repeated every duration_s, mirrored on odd repetitions."""
     base = load_scenario("paper-table1")
     duration = cycles * t_s
     events, r = [], 0
@@ -150,7 +153,8 @@ def boundary_sequence(cycles: int, t_s: float, tip) -> Scenario:
 
 # --------------------------------------------------------------------------- instrumentation
 class Probe:
-    """Per-cycle stage sums; the clock's sleep closes a cycle."""
+    """The loop's stage probe: each call closes one stage (the time since the previous call,
+    less the simulator's time in between); the clock's sleep closes a cycle."""
 
     def __init__(self, staged: bool):
         self.staged = staged
@@ -160,37 +164,18 @@ class Probe:
         self.total_cpu: list[int] = []
         self.excluded_ns = 0          # simulator time inside the cycle (not ours)
         self.excluded_cpu_ns = 0
-        self.active = False
         self.targets: list[tuple] = []
-        self.replans: list[bool] = []
+        self.loop: ControlLoop | None = None
+        self._last_ns = 0
+        self._last_excluded_ns = 0
 
-    def timed(self, name: str, fn):
-        if not self.staged:
-            return fn
+    def __call__(self, stage: str) -> None:
+        now = _clock()
+        self.acc[f"{stage}_us"] += now - self._last_ns - (self.excluded_ns - self._last_excluded_ns)
+        self._last_ns, self._last_excluded_ns = now, self.excluded_ns
 
-        def wrapper(*args, **kwargs):
-            if self.active:                  # nested: counts for the outer stage
-                return fn(*args, **kwargs)
-            self.active = True
-            ex0 = self.excluded_ns
-            t0 = _clock()
-            try:
-                return fn(*args, **kwargs)
-            finally:
-                self.acc[name] += _clock() - t0 - (self.excluded_ns - ex0)
-                self.active = False
-        return wrapper
-
-    def excluded(self, fn):
-        def wrapper(*args, **kwargs):
-            c0 = _cpu_clock()
-            t0 = _clock()
-            try:
-                return fn(*args, **kwargs)
-            finally:
-                self.excluded_ns += _clock() - t0
-                self.excluded_cpu_ns += _cpu_clock() - c0
-        return wrapper
+    def woke(self, wake_ns: int) -> None:
+        self._last_ns, self._last_excluded_ns = wake_ns, self.excluded_ns
 
     def close_cycle(self, cycle_ns: int, cycle_cpu_ns: int) -> None:
         self.total.append(cycle_ns)
@@ -199,6 +184,28 @@ class Probe:
             for name in STAGES:
                 self.per_cycle[name].append(self.acc[name])
                 self.acc[name] = 0
+            # The targets the watchdog gave the smoother this cycle (for the Ruckig comparison).
+            self.targets.append(tuple(self.loop.last_result.targets.targets))
+
+
+class ExcludedPeer:
+    """The stepped simulator as the master's peer, its service time kept out of the figures."""
+
+    def __init__(self, peer, probe: Probe):
+        self._peer = peer
+        self._probe = probe
+
+    def service(self, tick: int) -> None:
+        c0 = _cpu_clock()
+        t0 = _clock()
+        try:
+            self._peer.service(tick)
+        finally:
+            self._probe.excluded_ns += _clock() - t0
+            self._probe.excluded_cpu_ns += _cpu_clock() - c0
+
+    def serve_in_background(self):
+        return self._peer.serve_in_background()
 
 
 class BenchClock(SteppedClock):
@@ -221,12 +228,15 @@ class BenchClock(SteppedClock):
         self._ex, self._ex_cpu = p.excluded_ns, p.excluded_cpu_ns
         self._wake_cpu = _cpu_clock()
         self._wake = _clock()
+        p.woke(self._wake)
         return out
 
 
 def run_sequence(cfg: RobotConfig, scenario: Scenario, *, staged: bool, bus: str,
                  work_dir: Path) -> Probe:
-    """One loop run of ``scenario``; returns the probe with per-cycle figures."""
+    """One loop run of ``scenario``; returns the probe with per-cycle figures.  Staged: the
+    loop calls the probe after each stage (the cycle's and the shell's); otherwise it runs
+    without one, for the totals."""
     kin = Kinematics.from_config(cfg)
     tip = scenario.initial_tip_mm or cfg.initial_tip_mm
     q0 = (*map(float, kin.ik(tip)), 0.0)
@@ -238,8 +248,7 @@ def run_sequence(cfg: RobotConfig, scenario: Scenario, *, staged: bool, bus: str
         drives, handle = start_simulated_system(cfg, initial_q=q0, stepped=True)
         drives.configure()
         drives.enable(0)
-        sim = handle.simulator
-        sim.service = probe.excluded(sim.service)    # the drives' work is not the master's
+        drives.peer = ExcludedPeer(drives.peer, probe)   # the drives' work is not the master's
     run_dir = Path(tempfile.mkdtemp(prefix="run-", dir=work_dir))
     recorder = Recorder(run_dir, STREAMS)
     inputs = ScenarioInput(scenario, cfg.timing.setpoint_period_s)
@@ -249,24 +258,9 @@ def run_sequence(cfg: RobotConfig, scenario: Scenario, *, staged: bool, bus: str
     scheduler = FixedRateScheduler(clock, period_ns, 0, period_ns)
     inputs.set_start_time(period_ns * 1e-9)
     loop = ControlLoop(cfg, kin, inputs, drives, recorder, scheduler, start_tip_mm=tip,
-                       start_q=q0, duration_ticks=round(scenario.duration_s / cfg.timing.setpoint_period_s))
-    t = probe.timed
-    inputs.sample = t("input_us", inputs.sample)
-    loop.mapper.map = t("input_us", loop.mapper.map)
-    drives.poll_events = t("poll_us", drives.poll_events)
-    loop.watchdog.scale_targets = t("watchdog_us", loop.watchdog.scale_targets)
-    loop.watchdog.check_joints = t("watchdog_us", loop.watchdog.check_joints)
-    timed_set = t("smoothing_us", loop.smoother.set_targets)
-    if staged:
-        def capture(targets, _set=timed_set):
-            probe.targets.append(tuple(targets))
-            _set(targets)
-        loop.smoother.set_targets = capture
-    loop.smoother.step = t("smoothing_us", loop.smoother.step)
-    loop.kin = _LoopKinematics(kin, t("kinematics_us", kin.joint_state))
-    drives.write = t("encode_us", drives.write)
-    recorder.queue = t("record_us", recorder.queue)
-    recorder.flush = t("record_us", recorder.flush)
+                       start_q=q0, duration_ticks=round(scenario.duration_s / cfg.timing.setpoint_period_s),
+                       probe=probe if staged else None)
+    probe.loop = loop
     freeze = cfg.loop.realtime.enabled and cfg.loop.realtime.freeze_gc
     if freeze:                       # as athena-hil run does with loop.realtime
         gc.collect()
@@ -284,18 +278,6 @@ def run_sequence(cfg: RobotConfig, scenario: Scenario, *, staged: bool, bus: str
         else:
             drives.bus.shutdown()
     return probe
-
-
-class _LoopKinematics:
-    """The loop's view of the kinematics: its own joint_state call is timed; the watchdog
-    keeps the untimed instance (its IKM calls are watchdog time)."""
-
-    def __init__(self, kin: Kinematics, timed_joint_state):
-        self._kin = kin
-        self.joint_state = timed_joint_state
-
-    def __getattr__(self, name):
-        return getattr(self._kin, name)
 
 
 # --------------------------------------------------------------------------- Ruckig beside it
@@ -456,7 +438,7 @@ def run_bench(config_path: str, cycles: int, rates: tuple[str, ...] = RATES,
 
 
 def _targets(report: dict) -> dict:
-    """The issue's targets per command sequence, over every rate benched: total p99 <= 100 us
+    """The targets per command sequence, over every rate benched: total p99 <= 100 us
     (null bus, wall and CPU time, each tick's least time over the repeats; the raw p99 of all
     repeats is given beside it), and the smoother within 3x of Ruckig on the per-tick mean
     (all ticks and replan ticks), against each Ruckig reference."""
@@ -539,7 +521,7 @@ def main(argv: list[str] | None = None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--json", action="store_true", help="print the report as JSON")
     ap.add_argument("--cycles", type=int, default=10000, help="cycles per run (>= 10000 for the figures)")
-    ap.add_argument("--config", default=str(DEFAULT_CONFIG_PATH), help="robot.yaml (default the seed's)")
+    ap.add_argument("--config", default=str(DEFAULT_CONFIG_PATH), help="robot.yaml (default: the shipped robot.yaml, the paper's values)")
     ap.add_argument("--rates", nargs="+", choices=RATES, default=list(RATES),
                     help="the config's own rate and/or the same at 1 kHz (default both)")
     ap.add_argument("--sequences", nargs="+", choices=SEQUENCES, default=list(SEQUENCES))

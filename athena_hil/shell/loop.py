@@ -27,11 +27,9 @@ from athena_hil.core.watchdog import StopKind, WatchdogEvent, WatchdogState
 from athena_hil.drivers.base import SetpointRefused
 from athena_hil.inputs.sources import InputSample, InputSource
 from athena_hil.shell.recorder import Recorder
-from athena_hil.shell.records import (EVENTS_STREAM, STREAMS, TIMING_STREAM, TRAJECTORY, TRAJECTORY_STREAM,
-                                      EventRow, TimingRow, TrajectoryRow)
+from athena_hil.shell.records import (EVENTS_STREAM, TIMING_STREAM, TRAJECTORY_STREAM, EventRow, TimingRow,
+                                      TrajectoryRow)
 from athena_hil.shell.timebase import FixedRateScheduler, Wake
-
-__all__ = ["STREAMS", "TRAJECTORY", "ControlLoop", "LoopFault", "RunResult", "quick_stop_hold_ticks"]
 
 # After a CiA 402 quick stop the drives decelerate on their own; the loop keeps
 # SYNC going at least this long before it disables them (quick_stop_hold_ticks).
@@ -106,6 +104,7 @@ class ControlLoop:
         self.quick_stop_hold_ticks = quick_stop_hold_ticks(cfg)
         self.last_q = tuple(start_q)       # the setpoint the drives hold
         self.result = RunResult()
+        self.last_result: CycleResult | None = None    # the cycle's result of the last tick
         self.tick = 0
         self.scale = 1.0
         self.state_name = WatchdogState.RUNNING.name
@@ -130,6 +129,7 @@ class ControlLoop:
                 wake = self.scheduler.wait()
                 self.tick = k
                 result = self.cycle.step(self._cycle_input(k, wake), self.probe)
+                self.last_result = result
                 frames_before = self.drives.counters["frames_sent"]
                 compute_done_ns = self.clock.now_ns()
                 sent = self._send(k, result)
