@@ -16,7 +16,8 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from athena_hil.config import Geometry, load_config
-from athena_hil.core.kinematics import (CONDITIONS, L_INS_MIN_MM, MARGIN_NAMES, UNDEFINED_MARGIN, FKError,
+from athena_hil.core.kinematics import (CONDITIONS, FK_CONDITIONS, L_INS_MIN_MM, MARGIN_NAMES,
+                                   UNDEFINED_MARGIN, FKError,
                                    JointState, Kinematics, NonFiniteInputError, UnreachableError)
 
 CFG = load_config()
@@ -442,8 +443,55 @@ def test_non_finite_input_is_refused(bad):
                  st.floats(200.0, 280.0)))
 def test_fk_inverts_ik(rcm):
     tip = reachable_tip(rcm)
-    assume(np.linalg.norm(tip - X0) < 60)      # Newton from the configured X0
     assert np.max(np.abs(KIN.fk(KIN.ik(tip)) - tip)) <= 1e-9
+
+
+def random_reachable_tips(kin: Kinematics, n: int, seed: int) -> np.ndarray:
+    """n tips drawn uniformly from the ball |X| < L around the RCM, kept where reachable:
+    the whole reachable set, far beyond the configured workspace limits."""
+    rng = np.random.default_rng(seed)
+    found, count = [], 0
+    while count < n:
+        d = rng.normal(size=(200_000, 3))
+        d /= np.linalg.norm(d, axis=1)[:, None]
+        tips = d * (kin.geometry.L_mm * rng.uniform(size=(200_000, 1)) ** (1.0 / 3.0))
+        tips = tips[kin.reachable(tips)]
+        found.append(tips)
+        count += len(tips)
+    return np.concatenate(found)[:n]
+
+
+def test_fk_inverts_ik_over_the_whole_reachable_set():
+    """FK(IK(x)) = x for 100 000 random reachable tips, the mode of each given by det(A)'s sign.
+
+    A tip is recovered to 1e-9 mm, except where the joint values cannot say where the tip is
+    to 1e-9 mm: q carries its own rounding (ulp(q)), and |A^-1| ulp(q) is the tip travel it
+    hides. That happens only next to a det(A) = 0 surface (|A^-1| grows without bound), for a
+    handful of the tips; there FK must still be as good as q allows (within 32 |A^-1| ulp(q)).
+    """
+    tips = random_reachable_tips(KIN, 100_000, seed=7)
+    assert np.ptp(tips, axis=0).min() > 300           # spread far beyond the configured box
+    q = KIN.ik(tips)
+    det = KIN.det_a(tips)
+    back = KIN.fk(q, det_sign=np.sign(det))
+    err_mm = np.max(np.abs(back - tips), axis=1)
+    hidden_mm = np.max((np.abs(np.linalg.inv(KIN.jacobian(tips)))
+                        @ (np.abs(q) * np.finfo(float).eps)[..., None])[..., 0], axis=1)
+    missed = err_mm > 1e-9
+    assert np.count_nonzero(missed) <= 10                          # <= 0.01 % of the tips
+    assert np.all(err_mm[missed] <= 32.0 * hidden_mm[missed])      # ... as close as q allows
+    assert np.all(np.abs(det[missed]) * KIN.config.q3_row_length_mm < 0.01)   # next to det = 0
+    # and every tip found is a tip of its q, to float precision
+    residual = np.abs(KIN.ik(back) - q) * [1.0, 1.0, KIN.config.q3_row_length_mm]
+    assert np.max(residual) <= 1e-9
+
+
+def test_fk_of_a_pose_far_from_the_start_tip():
+    """Found by solving, not by a search from the configured start tip."""
+    q = (-1.15655, -206.318, 1.29883)
+    tip = KIN.fk(q)
+    assert tip == pytest.approx([131.753, 137.296, -125.318], abs=1e-3)
+    assert np.max(np.abs(KIN.ik(tip) - q)) <= 1e-12
 
 
 def test_fk_from_a_guess_and_on_arrays():
@@ -451,31 +499,85 @@ def test_fk_from_a_guess_and_on_arrays():
     tips = X0 + rng.uniform(-5, 5, (3, 3))
     assert np.max(np.abs(KIN.fk(KIN.ik(tips)) - tips)) <= 1e-9
     assert np.max(np.abs(KIN.fk(KIN.ik(tips[0]), tip_guess_mm=tips[0] + 0.5) - tips[0])) <= 1e-9
+    assert KIN.fk(KIN.ik(tips.reshape(3, 1, 3))).shape == (3, 1, 3)
 
 
-@pytest.mark.parametrize("q,reason", [
-    ((-150.0, 50.0, 1.0), "working mode"),        # q1 < q2 with s1 = +1
-    ((150.0, -250.0, 1.0), "l3"),                 # |q1 - q2| / 2 = 200 > l3
-    ((48.988, -194.657, 2.9), None),              # q3 far from any tip near X0
+def test_two_tips_of_one_q_lie_on_both_sides_of_det_zero():
+    tip = np.array([126.0, 56.0, 136.0])          # above the RCM, near a det(A) = 0 surface
+    q = KIN.ik(tip)
+    both = KIN.fk_tips(q)
+    assert len(both) == 2
+    for other in both:
+        assert np.max(np.abs(KIN.ik(other) - q)) <= 1e-12
+    signs = sorted(np.sign(KIN.det_a(t)) for t in both)
+    assert signs == [-1.0, 1.0]
+    assert np.sign(KIN.det_a(tip)) == -1.0
+    assert np.max(np.abs(KIN.fk(q, det_sign=-1) - tip)) <= 1e-9
+    other = KIN.fk(q, det_sign=+1)
+    assert np.linalg.norm(other - tip) > 10 and KIN.det_a(other) > 0
+    assert np.max(np.abs(KIN.fk(q) - tip)) <= 1e-9          # det(A) < 0 at X0, the default start
+    assert np.max(np.abs(KIN.fk(q, tip_guess_mm=other) - other)) <= 1e-9
+    assert len(KIN.fk_tips(KIN.ik(X0))) == 1
+
+
+@pytest.mark.parametrize("q,failing,reason", [
+    ((-150.0, 50.0, 1.0), ("working_mode",), "working mode"),     # q1 < q2 with s1 = +1
+    ((150.0, -250.0, 1.0), ("h",), "l3"),                         # |q1 - q2| / 2 = 200 > l3
+    ((10.0, -10.0, 1.33), ("E3",), "E3 has no rho3"),             # |kappa / R| > 1
+    ((48.988, -194.657, 2.9), ("rcm", "s3"), "other branch"),     # one root behind the RCM
 ])
-def test_fk_without_a_solution_raises(q, reason):
+def test_fk_without_a_solution_names_the_condition(q, failing, reason):
     with pytest.raises(FKError, match=reason) as err:
         KIN.fk(q)
-    assert err.value.q == q
+    assert err.value.q == q and err.value.failing == failing and err.value.index is None
+    assert set(failing) <= set(FK_CONDITIONS)
+    assert KIN.fk_tips(q) == ()
 
 
-def test_fk_respects_the_iteration_bound():
+def test_fk_with_l3_above_l1_names_e2():
+    kin = kin_for(l3_mm=250.0)
+    with pytest.raises(FKError, match="not < l1") as err:
+        kin.fk((205.0, -205.0, 1.0))           # h = 205 mm: < l3 = 250, > l1 = 200
+    assert err.value.failing == ("E2",)
+
+
+def test_fk_on_an_array_names_the_index_of_the_first_q_without_a_tip():
+    q = np.array([KIN.ik(X0), [10.0, -10.0, 1.33], [-150.0, 50.0, 1.0]])
+    with pytest.raises(FKError, match=r"array index \(1,\)") as err:
+        KIN.fk(q)
+    assert err.value.index == (1,) and err.value.failing == ("E3",)
+
+
+def test_newton_is_only_a_refinement():
+    """One iteration gives the tip as well as fifty: the solve does not iterate."""
     kin = Kinematics(G, dataclasses.replace(CFG.kinematics, fk_max_iterations=1), tuple(X0))
-    with pytest.raises(FKError, match="1 iterations"):
-        kin.fk(KIN.ik(X0 + [8.0, -6.0, 5.0]))
-    assert np.allclose(KIN.fk(KIN.ik(X0 + [8.0, -6.0, 5.0])), X0 + [8.0, -6.0, 5.0], atol=1e-9)
+    for tip in (X0 + [8.0, -6.0, 5.0], np.array([131.753, 137.296, -125.318])):
+        assert np.max(np.abs(kin.fk(KIN.ik(tip)) - tip)) <= 1e-9
 
 
-def test_fk_refuses_an_unreachable_start():
-    with pytest.raises(FKError, match="start tip"):
-        KIN.fk(KIN.ik(X0), tip_guess_mm=[0.0, 0.0, 0.0])
-    with pytest.raises(ValueError, match="no tip_guess_mm"):
-        Kinematics(G, CFG.kinematics).fk(KIN.ik(X0))
+def test_the_start_tip_only_chooses_between_two_tips():
+    two = KIN.ik([126.0, 56.0, 136.0])
+    with pytest.raises(FKError, match="start tip") as err:
+        KIN.fk(two, tip_guess_mm=[0.0, 0.0, 0.0])
+    assert err.value.failing == ("start_tip",)
+    assert np.max(np.abs(KIN.fk(KIN.ik(X0), tip_guess_mm=[0.0, 0.0, 0.0]) - X0)) <= 1e-9
+    no_start = Kinematics(G, CFG.kinematics)
+    assert np.max(np.abs(no_start.fk(KIN.ik(X0)) - X0)) <= 1e-9       # one tip: nothing to choose
+    with pytest.raises(ValueError, match="two tips"):
+        no_start.fk(two)
+    assert np.max(np.abs(no_start.fk(two, det_sign=-1) - [126.0, 56.0, 136.0])) <= 1e-9
+    with pytest.raises(ValueError, match="det_sign"):
+        KIN.fk(KIN.ik(X0), det_sign=0)
+    with pytest.raises(ValueError, match="shape"):
+        KIN.fk([1.0, 2.0])
+
+
+def test_reachable_is_the_rule_of_ik():
+    tips = np.array([X0, [215.0, 161.0, -108.0], [0.0, 0.0, 0.0], [126.0, 56.0, 136.0]])
+    assert KIN.reachable(tips).tolist() == [True, False, False, True]
+    assert KIN.reachable(X0).shape == ()
+    for tip, ok in zip(tips, KIN.reachable(tips), strict=True):
+        assert KIN.diagnose(tip).reachable == ok
 
 
 def _last_reachable(kin, tip_of, inside, outside):

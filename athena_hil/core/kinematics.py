@@ -60,12 +60,23 @@ L_INS_MIN_MM = 1e-3
 # case.  It is not listed as failing: the earlier condition is the reason.
 UNDEFINED_MARGIN = -math.inf
 
-# FK accepts a Newton solution only if the joint residual (q3 scaled by
-# kinematics.q3_row_length_mm) is this small: a guard against a stall at a
-# singular A, where the steps are tiny but the residual is not.
+# FK accepts a tip only if its joint residual |IKM(tip) - q| (q3 scaled by
+# kinematics.q3_row_length_mm) is this small.  A root of E3 on the other branch of
+# the working mode s3 misses q3 by far more (2 asin(D / 2 l2) - pi), except within
+# float precision of the E3 boundary, where both branches meet.
 FK_MAX_RESIDUAL_MM = 1e-6
-# Damped Newton: halve a step that leaves the workspace or raises the residual, at most this often.
-_FK_MAX_HALVINGS = 40
+
+#: Why forward kinematics finds no tip: condition name -> text (FKError.failing).
+FK_CONDITIONS: dict[str, str] = {
+    "working_mode": "s1 (q1 - q2) <= 0: no solution in the working mode s1",
+    "h": "h: |q1 - q2| / 2 >= l3",
+    "E2": "E2: |q1 - q2| / 2 >= l1 (no rho2 - l4 > 0)",
+    "E3": "E3: no rho3 for this q3",
+    "s3": "E3's rho3 gives q3 on the other branch of the working mode s3",
+    "rcm": "the tip would be at or behind the RCM (|P| >= L - L_INS_MIN_MM)",
+    "boundary": "the tip is on a reachability boundary",
+    "start_tip": "q has two tips and the start tip, whose sign of det(A) chooses, is unreachable",
+}
 
 # numpy behind the names of the math module, so stage functions are written once.
 _NP = types.SimpleNamespace(sqrt=np.sqrt, sin=np.sin, cos=np.cos, atan2=np.arctan2, asin=np.arcsin)
@@ -98,15 +109,23 @@ class UnreachableError(ValueError):
 
 
 class FKError(ValueError):
-    """Forward kinematics found no tip for the joint values (no solution or no convergence)."""
+    """Forward kinematics found no tip for the joint values.
 
-    def __init__(self, q, reason: str, iterations: int = 0, residual_mm: float | None = None):
+    ``failing`` names the conditions (:data:`FK_CONDITIONS`), ``reason`` says it
+    with the numbers, ``index`` is the index of ``q`` in an array call (None for one).
+    """
+
+    def __init__(self, q, reason: str, iterations: int = 0, residual_mm: float | None = None,
+                 failing: tuple[str, ...] = (), index: tuple[int, ...] | None = None):
         self.q = tuple(float(c) for c in q)
         self.reason = reason
         self.iterations = iterations
         self.residual_mm = residual_mm
+        self.failing = failing
+        self.index = index
+        where = f" (array index {index})" if index is not None else ""
         super().__init__(f"forward kinematics of q = ({self.q[0]:.6g} mm, {self.q[1]:.6g} mm, "
-                         f"{self.q[2]:.6g} rad): {reason}")
+                         f"{self.q[2]:.6g} rad){where}: {reason}")
 
 
 def _fmt_tip(tip) -> str:
@@ -298,6 +317,159 @@ def _det_a(p: _Params, s: _Pose):
     return 2.0 * dh_dc * dq3_drho3 * s.k * s.k / s.rho2
 
 
+# --------------------------------------------------------------------------- forward kinematics
+# FK is the closed form run backwards, one equation at a time (docs/kinematics.md):
+# E1 and h = (q1 - q2) / 2 give rho1 = (q1 + q2) / 2; E2 gives rho2 = l4 + sqrt(l1^2 - h^2);
+# E3 with q3 known is one equation in rho3,
+#     alpha sin rho3 - beta cos rho3 = kappa,   alpha = l3' - l2 sin q3,  beta = l2 cos q3,
+#     kappa = (l2^2 - alpha^2 - beta^2 - c^2) / (2 c),   c = rho2 - l4,
+# i.e. R sin(rho3 - phase) = kappa with R = |(alpha, beta)|: two roots per turn; and rho
+# gives P and the tip (|P| = L - l_ins).  A root is a tip if the IKM of that tip is q (the
+# working mode's s3 branch); of two such tips, one lies on each side of a det(A) = 0 surface.
+
+
+class _FKRoots(NamedTuple):
+    """Per q (arrays): E1-E3 solved for rho; ``rho3`` holds the two roots of E3 (or NaN)."""
+    h: np.ndarray
+    rho1: np.ndarray
+    rho2: np.ndarray
+    kappa_over_r: np.ndarray   # |.| > 1: E3 has no root
+    rho3: tuple[np.ndarray, np.ndarray]
+
+
+class _FKCandidate(NamedTuple):
+    """One root of E3 as a tip (arrays over q): the tip, whether it is a tip of q, and why not."""
+    rho3: np.ndarray
+    tip: np.ndarray            # (n, 3)
+    p_norm: np.ndarray         # |P| = L - l_ins
+    reachable: np.ndarray      # the tip's closed form exists
+    residual_mm: np.ndarray    # max |IKM(tip) - q|, q3 scaled; inf where not reachable
+    det_a: np.ndarray          # det(A) at the tip (NaN where not reachable)
+    q_of_tip: np.ndarray       # IKM(tip) (n, 3)
+
+    @property
+    def valid(self) -> np.ndarray:
+        return self.reachable & (self.residual_mm <= FK_MAX_RESIDUAL_MM)
+
+
+def _closed_form_masked(p: _Params, x, y, z) -> tuple[_Pose, np.ndarray]:
+    """The closed form on arrays and where it holds (every margin > 0, q finite); no raise."""
+    with np.errstate(all="ignore"):   # NaN where a stage is undefined; masked out
+        l = _l_ins(_NP, x, y, z)
+        k, u, w, rho1, rho2, rho3, c, hh = _stage_rho(_NP, p, x, y, z, l)
+        abs_h, l3p, sr, cr, a, b, D = _stage_abd(_NP, p, c, hh, rho3)
+        h, E, q1, q2, q3 = _stage_q(_NP, p, rho1, abs_h, a, b, D)
+        ok = np.logical_and.reduce([m > 0 for m in _margin_values(p, l, c, abs_h, D)])
+    # D = 0 (a, b both zero: possible only if l1 = l3) leaves q3 undefined.
+    ok &= (D > 0) & np.isfinite(q1) & np.isfinite(q2) & np.isfinite(q3)
+    return _Pose(x, y, z, l, k, u, w, rho1, rho2, rho3, c, h, l3p, sr, cr, a, b, D, E, q1, q2, q3), ok
+
+
+def _fk_roots(p: _Params, q: np.ndarray) -> _FKRoots:
+    """E1, E2 and the two roots of E3 for q (n, 3)."""
+    q1, q2, q3 = q[:, 0], q[:, 1], q[:, 2]
+    h = 0.5 * (q1 - q2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        c = np.sqrt(p.l1_sq - h * h)              # E2: c = rho2 - l4 = l1'
+        l3p = np.sqrt(p.l3_sq - h * h)
+        alpha = l3p - p.l2 * np.sin(q3)
+        beta = p.l2 * np.cos(q3)
+        kappa = (p.l2 * p.l2 - alpha * alpha - beta * beta - c * c) / (2.0 * c)
+        ratio = kappa / np.hypot(alpha, beta)
+        phase = np.arctan2(beta, alpha)
+        half = np.arcsin(ratio)                   # NaN where |ratio| > 1: no root
+    return _FKRoots(h, 0.5 * (q1 + q2), p.l4 + c, ratio, (phase + half, phase + np.pi - half))
+
+
+def _fk_candidate(p: _Params, q: np.ndarray, roots: _FKRoots, rho3: np.ndarray) -> _FKCandidate:
+    """The tip of one root of E3 (Eq. 3 and 2 backwards) and its IKM check."""
+    with np.errstate(invalid="ignore"):
+        xp = roots.rho2 * np.sin(rho3) - p.l0
+        zp = roots.rho2 * np.cos(rho3)
+        n = np.sqrt(xp * xp + roots.rho1 * roots.rho1 + zp * zp)   # |P| = L - l_ins
+        scale = (n - p.L) / n                                      # X = P / k, k = -|P| / l_ins
+        tip = np.stack([xp * scale, roots.rho1 * scale, zp * scale], axis=-1)
+        in_front = n < p.L - L_INS_MIN_MM                          # NaN compares False
+        tip = np.where(in_front[:, None], tip, 0.0)
+    s, ok = _closed_form_masked(p, tip[:, 0], tip[:, 1], tip[:, 2])
+    ok &= in_front
+    q_tip = np.stack([s.q1, s.q2, s.q3], axis=-1)
+    with np.errstate(invalid="ignore"):
+        residual = _fk_residual(p, q_tip, q)
+        det = _det_a(p, s)
+    ok &= np.isfinite(det)
+    return _FKCandidate(rho3, tip, n, ok, np.where(ok, residual, np.inf), det, q_tip)
+
+
+def _fk_residual(p: _Params, q_tip: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """max |IKM(tip) - q| with q3 scaled by the q3 row length (mm)."""
+    d = np.abs(q_tip - q)
+    return np.maximum(np.maximum(d[:, 0], d[:, 1]), p.row3_mm * d[:, 2])
+
+
+def _fk_refine(p: _Params, q: np.ndarray, tip: np.ndarray, residual: np.ndarray,
+               max_iterations: int, tolerance_mm: float) -> tuple[np.ndarray, np.ndarray, int]:
+    """Newton steps J dX = IKM(X) - q from the solved tips, each kept only if it lowers the
+    residual and stays reachable; until the steps are <= tolerance_mm or nothing improves.
+    Returns the tips, their residuals and the iterations run."""
+    active = np.isfinite(residual)
+    it = 0
+    while active.any() and it < max_iterations:
+        it += 1
+        s, _ = _closed_form_masked(p, tip[:, 0], tip[:, 1], tip[:, 2])
+        with np.errstate(all="ignore"):
+            cols = [_jet(p, s, *e, 0.0, 0.0, 0.0)[:3] for e in np.eye(3)]
+        J = np.stack([np.stack(c, axis=-1) for c in cols], axis=-1)           # dq/dX = -A
+        r = np.stack([s.q1, s.q2, s.q3], axis=-1) - q
+        with np.errstate(all="ignore"):
+            det = _det_a(p, s)
+        usable = active & np.all(np.isfinite(J), axis=(1, 2)) & np.isfinite(det) & (det != 0.0)
+        step = np.zeros_like(tip)
+        if usable.any():
+            step[usable] = np.linalg.solve(J[usable], r[usable][..., None])[..., 0]
+        new = tip - step
+        s_new, ok_new = _closed_form_masked(p, new[:, 0], new[:, 1], new[:, 2])
+        res_new = np.where(ok_new, _fk_residual(p, np.stack([s_new.q1, s_new.q2, s_new.q3], -1), q),
+                           np.inf)
+        better = usable & (res_new < residual)
+        tip = np.where(better[:, None], new, tip)
+        residual = np.where(better, res_new, residual)
+        active = better & (np.max(np.abs(step), axis=1) > tolerance_mm)
+    return tip, residual, it
+
+
+def _fk_choose(first: _FKCandidate, second: _FKCandidate,
+               sign: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per q the tip of the root that is a tip of q; of two, the one with det(A)'s sign
+    ``sign`` (the smaller residual if both or neither has it).  Residual inf: no tip."""
+    a, b = first.valid, second.valid
+    prefer_a = np.sign(first.det_a) == sign
+    prefer_b = np.sign(second.det_a) == sign
+    take_b = b & (~a | np.where(prefer_a == prefer_b, second.residual_mm < first.residual_mm, prefer_b))
+    tip = np.where(take_b[:, None], second.tip, first.tip)
+    residual = np.where(take_b, second.residual_mm, np.where(a, first.residual_mm, np.inf))
+    return tip, residual
+
+
+def _fk_det_sign(det_sign, shape: tuple) -> np.ndarray:
+    sign = np.broadcast_to(np.asarray(det_sign, dtype=float), shape).reshape(-1)
+    if not np.all((sign == 1.0) | (sign == -1.0)):
+        raise ValueError(f"det_sign: expected +1 or -1 (the sign of det(A)), got {det_sign!r}")
+    return sign
+
+
+def _fk_joint_values(q) -> np.ndarray:
+    qa = np.asarray(q, dtype=float)
+    if qa.ndim == 0 or qa.shape[-1] != 3:
+        raise ValueError(f"q: expected shape (..., 3) [q1_mm, q2_mm, q3_rad], got {qa.shape}")
+    _require_finite(qa, "q")
+    return qa
+
+
+def _flat_index(i: int, shape: tuple) -> tuple[int, ...] | None:
+    return None if shape == () else tuple(int(k) for k in np.unravel_index(i, shape))
+
+
 # --------------------------------------------------------------------------- the model
 class Kinematics:
     """Closed-form IKM, A, Adot, FK and reachability of the ATHENA parallel module."""
@@ -464,73 +636,128 @@ class Kinematics:
         return Reachability(True, (), m, det, det * self._p.row3_mm, cond)
 
     # ------------------------------------------------------------------ FK
-    def fk(self, q, tip_guess_mm=None) -> np.ndarray:
-        """Tip (mm) whose IKM is q = [q1_mm, q2_mm, q3_rad] (shape (3,) or (..., 3)).
+    def fk(self, q, tip_guess_mm=None, *, det_sign=None) -> np.ndarray:
+        """Tip (mm) whose IKM is q = [q1_mm, q2_mm, q3_rad], shape (3,) or (..., 3) like q.
 
-        Damped Newton with A from ``tip_guess_mm`` (default: the configured
-        initial tip), at most ``kinematics.fk_max_iterations`` iterations; done
-        when a step is <= ``kinematics.fk_tolerance_mm`` and the joint residual
-        (q3 scaled by q3_row_length_mm) <= FK_MAX_RESIDUAL_MM.  Raises FKError.
+        Solved, not searched: E1 and E2 give rho1 and rho2, E3 gives rho3 (two roots
+        per turn), rho gives the tip; Newton steps with A then refine it (at most
+        ``kinematics.fk_max_iterations``, until a step is <= ``kinematics.fk_tolerance_mm``).
+        Where q has two tips, one on each side of a det(A) = 0 surface, the one whose
+        det(A) has the sign ``det_sign`` (+1 or -1) is returned; by default the sign at
+        ``tip_guess_mm`` (default: the configured initial tip), which must then be reachable.
+        Raises FKError for the first q without a tip, naming the conditions that fail.
         """
-        qa = np.asarray(q, dtype=float)
-        if qa.shape[-1:] != (3,):
-            raise ValueError(f"q: expected shape (..., 3) [q1_mm, q2_mm, q3_rad], got {qa.shape}")
-        _require_finite(qa, "q")
-        guess = self.initial_tip_mm if tip_guess_mm is None else tip_guess_mm
-        if guess is None:
-            raise ValueError("fk: no tip_guess_mm and no configured initial tip to start from")
-        guess = np.broadcast_to(np.asarray(guess, dtype=float), qa.shape)
-        _require_finite(guess, "tip_guess_mm")
-        out = np.empty_like(qa)
-        for idx in np.ndindex(qa.shape[:-1]):
-            out[idx] = self._fk_one(qa[idx], guess[idx])
-        return out
-
-    def _fk_one(self, q: np.ndarray, guess: np.ndarray) -> np.ndarray:
+        qa = _fk_joint_values(q)
+        shape = qa.shape[:-1]
+        flat = qa.reshape(-1, 3)
+        sign = None if det_sign is None else _fk_det_sign(det_sign, shape)
         p = self._p
-        h = 0.5 * (q[0] - q[1])
+        roots = _fk_roots(p, flat)
+        first, second = (_fk_candidate(p, flat, roots, r) for r in roots.rho3)
+        found = first.valid | second.valid
+        if not found.all():
+            raise self._fk_error(flat, roots, (first, second), int(np.argmin(found)), shape)
+        two = first.valid & second.valid
+        if sign is None:
+            sign = self._fk_start_sign(flat, shape, tip_guess_mm, two)
+        tip, residual = _fk_choose(first, second, sign)
+        tip, _, _ = _fk_refine(p, flat, tip, residual, self.config.fk_max_iterations,
+                               self.config.fk_tolerance_mm)
+        return tip.reshape(qa.shape)
+
+    def fk_tips(self, q) -> tuple[np.ndarray, ...]:
+        """Every tip whose IKM is the one q = [q1_mm, q2_mm, q3_rad]: none, one, or two (one
+        on each side of a det(A) = 0 surface), in the order of E3's roots, refined like fk's."""
+        qa = _fk_joint_values(q)
+        if qa.shape != (3,):
+            raise ValueError(f"q: expected one [q1_mm, q2_mm, q3_rad], got shape {qa.shape}")
+        flat = qa.reshape(1, 3)
+        roots = _fk_roots(self._p, flat)
+        tips = []
+        for rho3 in roots.rho3:
+            cand = _fk_candidate(self._p, flat, roots, rho3)
+            if cand.valid[0]:
+                tip, _, _ = _fk_refine(self._p, flat, cand.tip, cand.residual_mm,
+                                       self.config.fk_max_iterations, self.config.fk_tolerance_mm)
+                tips.append(tip[0])
+        return tuple(tips)
+
+    def reachable(self, tip_mm) -> np.ndarray:
+        """Whether each tip of shape (3,) or (..., 3) is reachable (bool array of shape (...)):
+        the rule of :meth:`ik`, which raises where this is False."""
+        x, y, z = _components(tip_mm, "tip_mm")
+        return _closed_form_masked(self._p, x, y, z)[1]
+
+    def _fk_start_sign(self, q: np.ndarray, shape: tuple, tip_guess_mm,
+                       needed: np.ndarray) -> np.ndarray:
+        """det(A)'s sign at the start tip, per q (flat); it must be known where ``needed``
+        (where q has two tips), and is 0 elsewhere."""
+        sign = np.zeros(len(q))
+        if not needed.any():
+            return sign
+        guess = self.initial_tip_mm if tip_guess_mm is None else tip_guess_mm
+        i = int(np.argmax(needed))
+        if guess is None:
+            raise ValueError(f"fk: q = {q[i].tolist()} has two tips (one each side of det(A) = 0); "
+                             "give tip_guess_mm or det_sign to choose (no configured initial tip)")
+        g = np.asarray(guess, dtype=float)
+        if g.ndim == 0 or g.shape[-1] != 3:
+            raise ValueError(f"tip_guess_mm: expected shape (..., 3) [x, y, z], got {g.shape}")
+        _require_finite(g, "tip_guess_mm")
+        flat = np.broadcast_to(g, shape + (3,)).reshape(-1, 3)
+        s, ok = _closed_form_masked(self._p, flat[:, 0], flat[:, 1], flat[:, 2])
+        with np.errstate(all="ignore"):
+            det = _det_a(self._p, s)
+        ok &= np.isfinite(det) & (det != 0.0)
+        if not ok[needed].all():
+            i = int(np.argmax(needed & ~ok))
+            raise FKError(q[i], f"q has two tips (one each side of det(A) = 0) and the start tip "
+                                f"{_fmt_tip(flat[i])} mm (tip_guess_mm), whose sign of det(A) "
+                                f"chooses between them, is unreachable: "
+                                f"{self._unreachable(tuple(flat[i])).condition}",
+                          failing=("start_tip",), index=_flat_index(i, shape))
+        return np.where(needed, np.sign(np.where(ok, det, 0.0)), 0.0)
+
+    def _fk_error(self, q: np.ndarray, roots: _FKRoots, cands, i: int, shape: tuple) -> FKError:
+        """Why q[i] has no tip, with the numbers."""
+        p = self._p
+        qi, h = q[i], float(roots.h[i])
+        index = _flat_index(i, shape)
         if not p.s1 * h > 0:
-            raise FKError(q, f"q1 - q2 = {q[0] - q[1]:.6g} mm has no solution in working mode "
-                             f"s1 = {int(p.s1)} (needs s1 (q1 - q2) > 0)")
+            return FKError(qi, f"q1 - q2 = {qi[0] - qi[1]:.6g} mm has no solution in working mode "
+                               f"s1 = {int(p.s1)} (needs s1 (q1 - q2) > 0)", failing=("working_mode",),
+                           index=index)
         if not abs(h) < p.l3:
-            raise FKError(q, f"|q1 - q2| / 2 = {abs(h):.6g} mm is not < l3 = {p.l3:g} mm")
-        weight = np.array([1.0, 1.0, p.row3_mm])
+            return FKError(qi, f"|q1 - q2| / 2 = {abs(h):.6g} mm is not < l3 = {p.l3:g} mm",
+                           failing=("h",), index=index)
+        if not abs(h) < p.l1:
+            return FKError(qi, f"|q1 - q2| / 2 = {abs(h):.6g} mm is not < l1 = {p.l1:g} mm: E2 has "
+                               "no rho2", failing=("E2",), index=index)
+        ratio = float(roots.kappa_over_r[i])
+        if not abs(ratio) <= 1.0:
+            return FKError(qi, f"E3 has no rho3 for q3 = {qi[2]:.6g} rad at h = {h:.6g} mm "
+                               f"(kappa / R = {ratio:.6g}, needs |kappa / R| <= 1)",
+                           failing=("E3",), index=index)
+        failing, parts = [], []
+        for cand in cands:
+            name, why = self._fk_why_not(cand, i, qi)
+            failing.append(name)
+            parts.append(f"root rho3 = {float(cand.rho3[i]):.6g} rad: {why}")
+        return FKError(qi, "no tip: " + "; ".join(parts), failing=tuple(dict.fromkeys(failing)),
+                       index=index)
 
-        def residual(tip):   # weighted q(tip) - q, or None outside the workspace
-            s = self._pose(*tip)
-            return None if s is None else (np.array([s.q1, s.q2, s.q3]) - q) * weight
-
-        x = np.array(guess, dtype=float)
-        r = residual(x)
-        if r is None:
-            raise FKError(q, f"the start tip {_fmt_tip(x)} mm is unreachable: "
-                             f"{self._unreachable(tuple(x)).condition}")
-        tol = self.config.fk_tolerance_mm
-        for it in range(1, self.config.fk_max_iterations + 1):
-            # q(x - dx) = q(x) - J dx = q  =>  J dx = r, J = -A
-            try:
-                dx = np.linalg.solve(-self.jacobian(x), r / weight)
-            except (np.linalg.LinAlgError, UnreachableError) as exc:
-                raise FKError(q, f"A is singular at {_fmt_tip(x)} mm ({exc})", it,
-                              float(np.linalg.norm(r))) from None
-            step = 1.0
-            for _ in range(_FK_MAX_HALVINGS):
-                x_new = x - step * dx
-                r_new = residual(x_new)
-                if r_new is not None and (step * np.linalg.norm(dx) <= tol
-                                          or np.linalg.norm(r_new) < np.linalg.norm(r)):
-                    break
-                step *= 0.5
-            else:
-                raise FKError(q, f"no Newton step from {_fmt_tip(x)} mm stays in the workspace and "
-                                 "lowers the residual (no tip for these joint values near the start)",
-                              it, float(np.linalg.norm(r)))
-            x, r = x_new, r_new
-            if step * np.linalg.norm(dx) <= tol and np.linalg.norm(r) <= FK_MAX_RESIDUAL_MM:
-                return x
-        raise FKError(q, f"no convergence in {self.config.fk_max_iterations} iterations "
-                         f"(last tip {_fmt_tip(x)} mm)", self.config.fk_max_iterations,
-                      float(np.linalg.norm(r)))
+    def _fk_why_not(self, cand: _FKCandidate, i: int, qi: np.ndarray) -> tuple[str, str]:
+        p = self._p
+        n = float(cand.p_norm[i])
+        if not n < p.L - L_INS_MIN_MM:
+            return "rcm", (f"|P| = {n:.6g} mm puts the tip at or behind the RCM (needs |P| < "
+                           f"L = {p.L:g} mm)")
+        tip = tuple(float(c) for c in cand.tip[i])
+        if not cand.reachable[i]:
+            return "boundary", (f"the tip {_fmt_tip(tip)} mm is unreachable: "
+                                f"{self._unreachable(tip).condition}")
+        return "s3", (f"the tip {_fmt_tip(tip)} mm has q3 = {float(cand.q_of_tip[i, 2]):.6g} rad in the "
+                      f"working mode s3 = {int(p.s3)}, not {float(qi[2]):.6g} rad (a root on the other branch)")
 
     # ------------------------------------------------------------------ internals
     def _pose(self, x: float, y: float, z: float) -> _Pose | None:
@@ -563,19 +790,11 @@ class Kinematics:
 
     def _poses(self, tip_mm) -> _Pose:
         """The closed form on arrays (shape (...,) per field); raises for the first unreachable tip."""
-        p = self._p
         x, y, z = _components(tip_mm, "tip_mm")
-        with np.errstate(all="ignore"):   # NaN where a stage is undefined; masked out below
-            l = _l_ins(_NP, x, y, z)
-            k, u, w, rho1, rho2, rho3, c, hh = _stage_rho(_NP, p, x, y, z, l)
-            abs_h, l3p, sr, cr, a, b, D = _stage_abd(_NP, p, c, hh, rho3)
-            h, E, q1, q2, q3 = _stage_q(_NP, p, rho1, abs_h, a, b, D)
-            ok = np.logical_and.reduce([m > 0 for m in _margin_values(p, l, c, abs_h, D)])
-        # D = 0 (a, b both zero: possible only if l1 = l3) leaves q3 undefined.
-        ok &= (D > 0) & np.isfinite(q1) & np.isfinite(q2) & np.isfinite(q3)
+        pose, ok = _closed_form_masked(self._p, x, y, z)
         if not np.all(ok):
             self._raise_first(np.stack([x, y, z], axis=-1), ok)
-        return _Pose(x, y, z, l, k, u, w, rho1, rho2, rho3, c, h, l3p, sr, cr, a, b, D, E, q1, q2, q3)
+        return pose
 
     def _jet_q(self, s: _Pose, vx, vy, vz, ax, ay, az):
         """The jet on arrays; overflow (a tip within float precision of a boundary) raises."""
