@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import csv
+import json
 import os
 import signal
 import subprocess
@@ -110,3 +112,74 @@ def test_full_disk_is_reported(tmp_path):
         assert report["records_lost"] > 0  # counted, not hidden
     finally:
         subprocess.run(["umount", str(mnt)], capture_output=True)
+
+
+# --------------------------------------------------------------------------- well-formed CSV
+NASTY_DETAILS = ("node 1 (q1): EMCY 0x2310 (Current), error register 0x01",
+                 'a "quoted" word, and a comma', "two\nlines", "carriage\rreturn", "crlf\r\nend",
+                 "", " leading space", "trailing,", '"', "ünïcødé ✓")
+
+
+def test_values_with_commas_quotes_and_line_breaks_read_back_exactly(tmp_path):
+    run = prepare_run_dir(tmp_path / "run")
+    rec = Recorder(run, [StreamSpec("events.csv", ("tick", "time_s", "kind", "detail"))])
+    for k, detail in enumerate(NASTY_DETAILS):
+        rec.record(0, (k, k * 0.01, "drive_emcy", detail))
+    assert rec.close()["records_lost"] == 0
+    header, rows = read_csv_rows(run / "events.csv", ["tick", "detail"])
+    assert header == ["tick", "time_s", "kind", "detail"]
+    assert [r["detail"] for r in rows] == list(NASTY_DETAILS)
+    assert [float(r["time_s"]) for r in rows] == [k * 0.01 for k in range(len(NASTY_DETAILS))]
+    with open(run / "events.csv", newline="", encoding="utf-8") as f:   # any CSV reader agrees
+        assert [r[3] for r in list(csv.reader(f))[1:]] == list(NASTY_DETAILS)
+
+
+def test_plain_rows_are_written_as_before_repr_floats_unquoted(tmp_path):
+    run = prepare_run_dir(tmp_path / "run")
+    rec = Recorder(run, [StreamSpec("t.csv", ("tick", "x_mm", "state"))])
+    rows = [(0, 0.1 + 0.2, "RUNNING"), (1, -1e-300, "STOPPED"), (2, float("nan"), "SLOWING")]
+    for row in rows:
+        rec.record(0, row)
+    rec.close()
+    assert (run / "t.csv").read_text() == (
+        "tick,x_mm,state\n0,0.30000000000000004,RUNNING\n1,-1e-300,STOPPED\n2,nan,SLOWING\n")
+
+
+def test_a_record_cut_inside_quotes_is_dropped_and_bad_quoting_is_refused(tmp_path):
+    bad = tmp_path / "e.csv"
+    bad.write_text('tick,detail\n1,"whole, row"\n2,"cut short\n')   # killed mid-record
+    assert [r["detail"] for r in read_csv_rows(bad, ["tick"])[1]] == ["whole, row"]
+    bad.write_text('tick,detail\n1,"whole, row"\n2,"cut')
+    assert len(read_csv_rows(bad, ["tick"])[1]) == 1
+    bad.write_text('tick,detail\n1,"bad"quote\n')
+    with pytest.raises(RecorderError, match=r"line 2: not a CSV record"):
+        read_csv_rows(bad, ["tick"])
+    bad.write_text('tick,detail\n1,"two\nlines"\n2\n')
+    with pytest.raises(RecorderError, match="line 4: 1 values, expected 2"):
+        read_csv_rows(bad, ["tick"])
+    bad.write_text("tick,det")
+    with pytest.raises(RecorderError, match="header row is cut short"):
+        read_csv_rows(bad, ["tick"])
+
+
+def test_every_file_of_a_run_with_an_emcy_reads_strictly(tmp_path):
+    """An EMCY's detail has commas: events.csv must still be one row per event."""
+    import can
+
+    from athena_hil.cli.main import main
+    from athena_hil.shell.records import STREAMS
+
+    out = tmp_path / "run"
+    main(["run", "--sim", "--fast", "--duration", "3", "--fault", "emcy@1:1", "--out", str(out)])
+    for spec in STREAMS:
+        header, rows = read_csv_rows(out / spec.filename, spec.columns)
+        assert tuple(header) == spec.columns and rows, spec.filename
+    summary = json.loads((out / "summary.json").read_text())
+    _, events = read_csv_rows(out / "events.csv", ["tick", "kind", "detail"])
+    assert [(int(e["tick"]), e["kind"], e["detail"]) for e in events] == [
+        (e["tick"], e["kind"], e["detail"]) for e in summary["watchdog_events"]]
+    assert any("," in e["detail"] and e["kind"] == "drive_emcy" for e in events)
+    _, trajectory = read_csv_rows(out / "trajectory.csv", ["tick"])
+    assert len(trajectory) == summary["cycles"]
+    with can.CanutilsLogReader(out / "can.log") as log:
+        assert sum(1 for _ in log) == summary["can_log"]["frames"]

@@ -2,8 +2,10 @@
 
 The loop hands each row (a tuple of floats/ints/str) to :meth:`Recorder.record`,
 which pickles it (about 1 µs) and appends it to a non-blocking pipe to a writer
-*process*.  The writer formats CSV with ``repr`` floats (bit-exact on reading
-back) and flushes after every batch it reads.  A separate process keeps the
+*process*.  The writer writes CSV with the :mod:`csv` module (RFC 4180 quoting: a
+value with a comma, a quote or a line break is quoted, so an event's detail text
+cannot break its row), floats as ``repr`` (bit-exact on reading back), and
+flushes after every batch it reads.  :func:`read_csv_rows` reads them back.  A separate process keeps the
 formatting and the file I/O off the loop's GIL, and makes the recording
 survive a SIGKILL of the loop: what reached the pipe is written when the
 writer sees end-of-file.  If the pipe is full, rows wait in memory and go out
@@ -17,6 +19,7 @@ from __future__ import annotations
 
 import csv
 import errno
+import io
 import json
 import os
 import pickle
@@ -171,14 +174,17 @@ class Recorder:
 
 
 def read_csv_rows(path: Path, required: Sequence[str]) -> tuple[list[str], list[dict[str, str]]]:
-    """Read a recorded CSV; a missing file, missing columns or a ragged row raise RecorderError.
+    """Read a recorded CSV strictly; a missing file, missing columns, a ragged row or bad
+    quoting raise RecorderError naming the file and the line.
 
-    The last line of a run killed mid-write may be cut short; such a trailing
-    partial line is dropped (it is reported in the error only if it is not last).
+    Quoted values may hold commas, quotes and line breaks.  The last record of a run
+    killed mid-write may be cut short (no final line break, or an open quote at the
+    end of the file); that one record is dropped.
     """
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        with path.open(encoding="utf-8", newline="") as f:   # line breaks in values stay as written
+            text = f.read()
     except FileNotFoundError:
         raise RecorderError(f"{path}: file not found") from None
     except UnicodeDecodeError as exc:
@@ -187,26 +193,41 @@ def read_csv_rows(path: Path, required: Sequence[str]) -> tuple[list[str], list[
                             "CSV record") from None
     except OSError as exc:
         raise RecorderError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    lines = text.splitlines()
-    if not lines:
+    if not text:
         raise RecorderError(f"{path}: empty file, expected a header row")
-    if not text.endswith("\n"):
-        lines = lines[:-1]  # a cut-short last line from a killed run
-    reader = csv.reader(lines)
-    header = next(reader, None) or []
+    records, open_quote = _csv_records(path, text)
+    if not (open_quote or text.endswith("\n")) and records:
+        records.pop()   # a cut-short last record from a killed run
+    if not records:
+        raise RecorderError(f"{path}: the header row is cut short, expected a header row")
+    header = records[0][1]
     missing = [c for c in required if c not in header]
     if missing:
         raise RecorderError(f"{path}: not a run record: missing column(s) {', '.join(missing)}")
     rows = []
-    try:
-        for line_no, values in enumerate(reader, start=2):
-            if len(values) != len(header):
-                raise RecorderError(f"{path}: line {line_no}: {len(values)} values, "
-                                    f"expected {len(header)}")
-            rows.append(dict(zip(header, values)))
-    except csv.Error as exc:
-        raise RecorderError(f"{path}: not a CSV record: {exc}") from None
+    for line_no, values in records[1:]:
+        if len(values) != len(header):
+            raise RecorderError(f"{path}: line {line_no}: {len(values)} values, "
+                                f"expected {len(header)}")
+        rows.append(dict(zip(header, values, strict=True)))
     return header, rows
+
+
+def _csv_records(path: Path, text: str) -> tuple[list[tuple[int, list[str]]], bool]:
+    """(first line number, values) of every record, and whether the file ends inside a
+    quoted value (a cut-short last record, which is not in the list)."""
+    reader = csv.reader(io.StringIO(text, newline=""), strict=True)
+    records = []
+    line_no = 1
+    try:
+        for values in reader:
+            records.append((line_no, values))
+            line_no = reader.line_num + 1
+    except csv.Error as exc:
+        if str(exc) == "unexpected end of data":      # strict: only at the end, in quotes
+            return records, True
+        raise RecorderError(f"{path}: line {line_no}: not a CSV record: {exc}") from None
+    return records, False
 
 
 # --------------------------------------------------------------------------- writer process
@@ -214,6 +235,33 @@ def _format(value) -> str:
     if isinstance(value, float):
         return repr(value)
     return str(value)
+
+
+class _CsvLines:
+    """Rows to CSV text with the csv module: minimal quoting, "\\n" line ends, floats as repr.
+
+    The csv module quotes a value holding a comma, a quote or a "\\n", but not a lone
+    "\\r" when the line end is "\\n"; a row with such a value is written with every value
+    quoted, so that no reader takes the "\\r" for the end of the row."""
+
+    def __init__(self):
+        self._buffer = io.StringIO(newline="")
+        self._minimal = csv.writer(self._buffer, lineterminator="\n")
+        self._quoted = csv.writer(self._buffer, lineterminator="\n", quoting=csv.QUOTE_ALL)
+
+    def add(self, row) -> None:
+        cells = [_format(v) for v in row]
+        if any("\r" in c for c in cells):
+            self._quoted.writerow(cells)
+        else:
+            self._minimal.writerow(cells)
+
+    def take(self) -> str:
+        """The text of the rows added since the last call."""
+        text = self._buffer.getvalue()
+        self._buffer.seek(0)
+        self._buffer.truncate()
+        return text
 
 
 def _writer_main(spec_json: str, read_fd: int) -> int:
@@ -233,10 +281,12 @@ def _writer_main(spec_json: str, read_fd: int) -> int:
     def fail(message: str) -> None:
         report(f"error {message}")
 
+    lines = _CsvLines()
     try:
         for filename, columns in spec["streams"]:
             f = open(run_dir / filename, "x", encoding="utf-8", newline="")
-            f.write(",".join(columns) + "\n")
+            lines.add(columns)
+            f.write(lines.take())
             f.flush()
             files.append(f)
             written.append(0)
@@ -257,7 +307,7 @@ def _writer_main(spec_json: str, read_fd: int) -> int:
             continue
         if chunk:
             buffer += chunk
-        lines_by_file: dict[int, list[str]] = {}
+        rows_by_file: dict[int, list[tuple]] = {}
         offset = 0
         while len(buffer) - offset >= _LENGTH.size:
             (n,) = _LENGTH.unpack_from(buffer, offset)
@@ -268,14 +318,16 @@ def _writer_main(spec_json: str, read_fd: int) -> int:
                 break
             stream, row = pickle.loads(bytes(buffer[offset + _LENGTH.size: offset + _LENGTH.size + n]))
             offset += _LENGTH.size + n
-            lines_by_file.setdefault(stream, []).append(",".join(map(_format, row)))
+            rows_by_file.setdefault(stream, []).append(row)
         del buffer[:offset]
         if ok:
             try:
-                for stream, lines in lines_by_file.items():
-                    files[stream].write("\n".join(lines) + "\n")
+                for stream, rows in rows_by_file.items():
+                    for row in rows:
+                        lines.add(row)
+                    files[stream].write(lines.take())
                     files[stream].flush()
-                    written[stream] += len(lines)
+                    written[stream] += len(rows)
             except OSError as exc:
                 ok = False
                 what = "disk full" if exc.errno == errno.ENOSPC else exc.strerror
