@@ -1,4 +1,4 @@
-"""The recorder in whole runs (issue 7, item 4): a SIGKILLed real-time run keeps its record
+"""The recorder in whole runs: a SIGKILLed real-time run keeps its record
 up to its last moments and the tools read it; a run directory is never overwritten; a full
 disk stops the robot with a controlled stop and says so; ``record()`` never blocks."""
 
@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import selectors
 import signal
 import subprocess
 import sys
@@ -15,9 +16,9 @@ from pathlib import Path
 import pytest
 
 from athena_hil.cli.main import EXIT_USAGE_ERROR, main
+from athena_hil.shell.outcome import EXIT_RECORDER_FAILURE
 from athena_hil.shell.recorder import Recorder, StreamSpec, prepare_run_dir, read_csv_rows
-from athena_hil.shell.run import EXIT_RECORD_INCOMPLETE
-from tests.e2e_helpers import run_sim, write_scenario
+from tests.e2e_helpers import run_sim, tolerant_config, write_scenario
 
 KILL_BOUND_NS = 100_000_000     # the issue's bound: on disk up to 100 ms before the kill
 
@@ -34,16 +35,34 @@ def _rows_or_none(path: Path, required):
         return None
 
 
+def _read_line(child: subprocess.Popen, timeout_s: float) -> str:
+    """The next line the child prints on stdout, waiting at most ``timeout_s``."""
+    with selectors.DefaultSelector() as sel:
+        sel.register(child.stdout, selectors.EVENT_READ)
+        if not sel.select(timeout_s):
+            pytest.fail(f"the child printed no line in {timeout_s:g} s")
+    return child.stdout.readline().decode()
+
+
+@pytest.mark.realtime
+@pytest.mark.slow
 def test_sigkilled_real_time_run_is_on_disk_to_its_last_moments(tmp_path, capsys):
     """A real `python -m athena_hil run --sim` (real-time clock, CLOCK_MONOTONIC, as this
-    test's time.monotonic_ns) is killed with SIGKILL in the middle of a 60 s scenario."""
+    test's time.monotonic_ns) is killed with SIGKILL in the middle of a 60 s scenario.
+
+    The child is certainly running when killed: it says it started (its first line on
+    stdout), its record shows the cyclic phase, and its config allows any number of
+    overruns in a row, so a busy machine cannot end it early with an overrun stop."""
     run = tmp_path / "killed"
     scenario = _long_scenario(tmp_path / "long.yaml")
-    child = subprocess.Popen([sys.executable, "-m", "athena_hil", "run", "--sim",
-                              "--scenario", str(scenario), "--out", str(run)],
-                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    cfg = tolerant_config(tmp_path / "robot.yaml")
+    child = subprocess.Popen([sys.executable, "-m", "athena_hil", "run", "--sim", "--config",
+                              str(cfg), "--scenario", str(scenario), "--out", str(run)],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
-        deadline = time.monotonic() + 20
+        line = _read_line(child, 60)
+        assert line.startswith("run: started, recording to "), (line, child.poll())
+        deadline = time.monotonic() + 60
         while time.monotonic() < deadline:        # wait for the cyclic phase: 100+ cycles
             rows = _rows_or_none(run / "timing.csv", ["tick"])
             if rows and len(rows) > 100:
@@ -51,8 +70,9 @@ def test_sigkilled_real_time_run_is_on_disk_to_its_last_moments(tmp_path, capsys
             assert child.poll() is None, child.stderr.read().decode()
             time.sleep(0.05)
         else:
-            pytest.fail("the run did not reach 100 cycles in 20 s")
+            pytest.fail("the run did not reach 100 cycles in 60 s")
         time.sleep(0.37)
+        assert child.poll() is None, child.stderr.read().decode()
         killed_ns = time.monotonic_ns()
         child.send_signal(signal.SIGKILL)
         child.wait(timeout=10)
@@ -122,8 +142,9 @@ def test_full_disk_during_a_run_stops_the_robot_and_says_so(tmp_path, capsys):
     finally:
         subprocess.run(["umount", str(mnt)], capture_output=True)
     assert "Traceback" not in captured.err
-    # exit 1: the robot stopped, the record is incomplete (documented in run_main)
-    assert code == EXIT_RECORD_INCOMPLETE
+    # the robot stopped, the record is incomplete: the recorder failure's exit status
+    assert code == EXIT_RECORDER_FAILURE
+    assert "outcome: fault_stop (recorder); first fault stop_requested" in captured.out
     stop = [line for line in captured.out.splitlines() if line.startswith("stop: ")]
     assert len(stop) == 1
     # the stop names the cause, and it was the controlled stop, down to standstill

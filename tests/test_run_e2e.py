@@ -8,7 +8,6 @@ import signal
 import struct
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import can
@@ -16,11 +15,21 @@ import pytest
 
 from athena_hil import config as C
 from athena_hil.cli.main import main
-from athena_hil.sim.faultmatrix import singularity_approach
 from athena_hil.core.kinematics import Kinematics
-from athena_hil.shell.loop import TRAJECTORY
-from athena_hil.drivers.base import axis_scales
-from tests.e2e_helpers import column, rows, run_sim, summary, write_config, write_scenario
+from athena_hil.drivers.units import axis_scales
+from athena_hil.shell.outcome import EXIT_FAULT_STOP, EXIT_REFUSED, EXIT_USAGE_ERROR
+from athena_hil.shell.records import TRAJECTORY
+from athena_hil.sim.faultmatrix import singularity_approach
+from tests.e2e_helpers import (
+    column,
+    rows,
+    run_sim,
+    summary,
+    tolerant_config,
+    wait_for_row,
+    write_config,
+    write_scenario,
+)
 
 CFG = C.load_config()
 KIN = Kinematics.from_config(CFG)
@@ -48,7 +57,7 @@ def test_bare_run_reproduces_table1_end_to_end(paper_run):
     assert end[2] - start[2] == pytest.approx(4.502607, abs=1e-5)
     # The start is X0 up to the count resolution of the simulated drives (1 um on q1/q2,
     # 1e-5 rad on q3: a few um at the tip), measured and run through FK for a bumpless start.
-    assert max(abs(a - b) for a, b in zip(start, CFG.initial_tip_mm)) < 5e-3
+    assert max(abs(a - b) for a, b in zip(start, CFG.initial_tip_mm, strict=True)) < 5e-3
     assert s["stop_reason"].startswith("stop_requested: scenario complete")
     assert s["max_abs_accel_mm_s2"] <= A_MAX + 1e-9
     assert s["records"]["records_lost"] == 0
@@ -81,17 +90,17 @@ def test_can_log_shows_the_whole_sequence_and_the_setpoints(paper_run):
     scales = axis_scales(CFG)
     syncs = [i for i, m in enumerate(msgs) if m.arbitration_id == 0x080]
     cyclic = syncs[-len(traj) - 1:]   # the loop's SYNCs (+ the stop's own SYNC at the end)
-    for row, (a, b) in zip(traj, zip(cyclic, cyclic[1:])):
+    for a, b in zip(cyclic[:-1], cyclic[1:], strict=True):
         rpdos = [m for m in msgs[a + 1:b] if 0x200 < m.arbitration_id < 0x280]
         assert sorted(m.arbitration_id for m in rpdos) == [0x200 + n for n in nodes]
     first_cycle = msgs[cyclic[0] - 4:cyclic[0]]
-    for m, sc, key in zip(first_cycle, scales, ("q1_mm", "q2_mm", "q3_rad", "q4_rad")):
+    for m, sc, key in zip(first_cycle, scales, ("q1_mm", "q2_mm", "q3_rad", "q4_rad"), strict=True):
         _, counts = struct.unpack_from("<Hi", m.data)
         assert counts == sc.to_counts(float(traj[0][key]))
     mid = len(traj) // 2
     block = [m for m in msgs[cyclic[mid] + 1:cyclic[mid + 1]] if 0x200 < m.arbitration_id < 0x280]
     for m, sc, key in zip(sorted(block, key=lambda m: m.arbitration_id), scales,
-                          ("q1_mm", "q2_mm", "q3_rad", "q4_rad")):
+                          ("q1_mm", "q2_mm", "q3_rad", "q4_rad"), strict=True):
         _, counts = struct.unpack_from("<Hi", m.data)
         assert counts == sc.to_counts(float(traj[mid + 1][key]))
 
@@ -112,7 +121,7 @@ def test_bumpless_start_from_another_pose(tmp_path):
     q_start = KIN.ik(tip)
     # The drives stood at IK(tip) rounded to counts (half a count: 5e-4 mm, 5e-6 rad).
     half_count = [0.5 / a.counts_per_unit + 1e-12 for a in CFG.drives.axes[:3]]
-    assert all(abs(a - b) <= tol for a, b, tol in zip(s["start_q"], q_start, half_count))
+    assert all(abs(a - b) <= tol for a, b, tol in zip(s["start_q"][:3], q_start, half_count, strict=True))
     assert s["start_tip_mm"] == pytest.approx(list(tip), abs=5e-3)
     traj = rows(out / "trajectory.csv")
     first = [float(traj[0][k]) for k in ("q1_mm", "q2_mm", "q3_rad", "q4_rad")]
@@ -121,23 +130,32 @@ def test_bumpless_start_from_another_pose(tmp_path):
         q = column(traj, key)
         # No jump: every step within the joint velocity limit, and none at all while the
         # scenario is still at rest (its first event is at 0.1 s).
-        assert max(abs(b - a) for a, b in zip(q, q[1:])) <= CFG.limits.joints.max_velocity[k] * T_S
+        assert max(abs(b - a) for a, b in zip(q[:-1], q[1:], strict=True)) <= CFG.limits.joints.max_velocity[k] * T_S
         assert q[:10] == [q[0]] * 10
 
 
 def test_unreachable_start_pose_is_refused(tmp_path, capsys):
     out = tmp_path / "run"
-    assert run_sim(out, "--sim-initial-tip", "200", "150", "-300") == 2
+    assert run_sim(out, "--sim-initial-tip", "200", "150", "-300") == EXIT_USAGE_ERROR
     err = capsys.readouterr().err
     assert "unreachable" in err and "Traceback" not in err
+    assert not out.exists()     # an argument that cannot be: nothing started
 
 
 def test_start_pose_outside_the_limits_is_refused_with_pose_and_limit(tmp_path, capsys):
+    """Drives found outside the limits: the bumpless start refuses (exit 5); what the start
+    wrote (the bus traffic of the start-up) stays, marked refused."""
     out = tmp_path / "run"
     # Reachable, but outside the placeholder box (x <= 215 mm).
-    assert run_sim(out, "--sim-initial-tip", "216", "150", "-100") == 2
+    assert run_sim(out, "--sim-initial-tip", "216", "150", "-100") == EXIT_REFUSED
     err = capsys.readouterr().err
-    assert "refusing to enable" in err and "box.x_max" in err
+    lines = [line for line in err.splitlines() if " error: " in line]
+    assert len(lines) == 1 and "Traceback" not in err
+    assert "start refused" in lines[0] and "refusing to enable" in lines[0] and "box.x_max" in lines[0]
+    s = summary(out)
+    assert s["outcome"] == "refused" and s["stop_category"] == "pose" and s["exit_code"] == EXIT_REFUSED
+    assert "box.x_max" in s["refused"] and s["first_fault"] is None
+    assert not (out / "trajectory.csv").exists()
 
 
 @pytest.mark.parametrize("deflection,name", [
@@ -191,10 +209,19 @@ def test_singularity_approach_stops_before_det_stop(tmp_path):
 ])
 def test_each_drive_fault_stops_within_its_bound(tmp_path, fault, kind, bound_s):
     out = tmp_path / "run"
-    assert run_sim(out, "--fault", fault) == 0
+    assert run_sim(out, "--fault", fault) == EXIT_FAULT_STOP
     s = summary(out)
     at_s = float(fault.split("@")[1].split(":")[0])
     ev = next(e for e in s["watchdog_events"] if e["kind"] == kind)
+    # the outcome names the first fault: the first event of the tick that saw this one
+    # (a stalled motor's EMCY 0x8611 comes with its following error)
+    assert s["outcome"] == "fault_stop" and s["exit_code"] == EXIT_FAULT_STOP
+    first_of_tick = next(e for e in s["watchdog_events"] if e["tick"] == ev["tick"])
+    assert s["first_fault"] == {k: first_of_tick[k] for k in ("kind", "node_id", "tick", "detail")}
+    assert s["first_fault"]["kind"] in (kind, "drive_emcy")
+    assert s["stop_category"] == "drive"
+    node = int(fault.split(":")[1]) if ":" in fault else None
+    assert node is None or s["first_fault"]["node_id"] == node
     traj = rows(out / "trajectory.csv")
     if bound_s is None:
         # A stalled motor: detected within 2 ticks of the target leaving the 0x6065 window
@@ -219,7 +246,7 @@ def test_each_drive_fault_stops_within_its_bound(tmp_path, fault, kind, bound_s)
 def test_frames_from_an_unknown_node_change_nothing(tmp_path, paper_run):
     """A foreign node on the bus (id 0x7F) talks during the run: its frames are counted and
     logged; the run is identical to the undisturbed one."""
-    from athena_hil.drivers import simulator as sim_mod
+    from athena_hil.drivers import simsystem as sim_mod
 
     original = sim_mod.start_simulated_system
 
@@ -263,35 +290,47 @@ def test_frames_from_an_unknown_node_change_nothing(tmp_path, paper_run):
 def test_overrun_burst_stops_the_robot(tmp_path, count, stops):
     """Each stalled cycle takes 3 periods: the 2 deadlines it misses are skipped, never caught up."""
     out = tmp_path / "run"
-    assert run_sim(out, "--fault", f"overrun@1.0={count}") == 0
+    assert run_sim(out, "--fault", f"overrun@1.0={count}") == (EXIT_FAULT_STOP if stops else 0)
     s = summary(out)
+    assert s["outcome"] == ("fault_stop" if stops else "completed")
+    assert s["stop_category"] == ("overruns" if stops else "scenario")
     assert s["overruns"] == count
     assert s["skipped_deadlines"] == 2 * count
     timing = rows(out / "timing.csv")
     deadlines = [int(r["deadline_ns"]) for r in timing]
     period_ns = round(T_S * 1e9)
-    gaps = [b - a for a, b in zip(deadlines, deadlines[1:])]
+    gaps = [b - a for a, b in zip(deadlines[:-1], deadlines[1:], strict=True)]
     assert all(g % period_ns == 0 and g >= period_ns for g in gaps)
     assert sum(g // period_ns - 1 for g in gaps) == 2 * count
     assert s["stop_reason"].startswith("overruns") == stops
 
 
+@pytest.mark.realtime
+@pytest.mark.slow
 def test_sigint_during_motion_stops_within_a_max_and_leaves_complete_files(tmp_path):
-    """Real time (not stepped): a child `athena-hil run --sim` gets SIGINT mid-motion."""
+    """Real time (not stepped): a child `athena-hil run --sim` gets SIGINT mid-motion.
+
+    On a busy machine the real-time loop may overrun: its config allows any number of
+    overruns in a row (the test is about the signal), and the signal goes out once the
+    trajectory shows the tip moving, however long that takes."""
     out = tmp_path / "run"
     scen = write_scenario(tmp_path / "long.yaml", [(0.1, [0.0, 0.0, 0.9])], duration_s=30.0)
-    proc = subprocess.Popen([sys.executable, "-m", "athena_hil", "run", "--sim", "--scenario",
-                             str(scen), "--out", str(out)],
+    cfg = tolerant_config(tmp_path / "robot.yaml")
+    proc = subprocess.Popen([sys.executable, "-m", "athena_hil", "run", "--sim", "--config", str(cfg),
+                             "--scenario", str(scen), "--out", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    deadline = time.monotonic() + 30
-    while time.monotonic() < deadline and not (out / "trajectory.csv").exists():
-        time.sleep(0.05)
-    time.sleep(1.5)  # moving at 10 mm/s by now
-    proc.send_signal(signal.SIGINT)
-    stdout, stderr = proc.communicate(timeout=30)
+    try:
+        wait_for_row(proc, out / "trajectory.csv", lambda r: float(r["vz_mm_s"]) > 9.0, 60)
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
     assert proc.returncode == 0, stderr.decode()
     s = summary(out)
     assert s["stop_reason"] == "stop_requested: SIGINT"
+    assert s["outcome"] == "operator_stop" and s["stop_category"] == "operator"
     assert s["max_abs_accel_mm_s2"] <= A_MAX + 1e-9
     traj = rows(out / "trajectory.csv")
     assert len(traj) == s["cycles"] and s["records"]["records_lost"] == 0
@@ -306,7 +345,7 @@ def test_sigint_during_motion_stops_within_a_max_and_leaves_complete_files(tmp_p
 def test_without_sim_a_missing_space_mouse_refuses_before_any_bus_traffic(tmp_path, capsys):
     out = tmp_path / "run"
     # No space mouse can be opened on a CI machine (no device; often no hidapi either).
-    assert main(["run", "--out", str(out)]) == 2
+    assert main(["run", "--out", str(out)]) == EXIT_REFUSED
     err = capsys.readouterr().err
     assert "space mouse" in err and "Traceback" not in err
     assert not out.exists()   # nothing was started, nothing left behind
@@ -318,6 +357,7 @@ def test_without_sim_drives_that_do_not_answer_are_named(tmp_path, capsys):
         d["bus"].update(interface="virtual", channel=f"empty-{os.getpid()}"),
         d["drives"].update(sdo_timeout_s=0.05)))
     out = tmp_path / "run"
-    assert main(["run", "--config", str(cfg), "--input", "scenario", "--out", str(out)]) == 2
+    assert main(["run", "--config", str(cfg), "--input", "scenario", "--out", str(out)]) == EXIT_REFUSED
     err = capsys.readouterr().err
     assert "node 1 (q1)" in err and "no SDO answer" in err and "Traceback" not in err
+    assert not out.exists()   # the start wrote nothing: no run directory is left

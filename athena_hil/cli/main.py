@@ -2,13 +2,17 @@
 
 Each subcommand is registered by a ``_add_*`` function that sets ``func`` on its
 parser; ``func(args)`` returns the exit code.  Errors a person can act on
-(bad config, unreachable tip, missing device) are printed as one line on stderr
-with exit code 2, never as a traceback.
+(bad config, unreachable tip, missing device) are printed as one line on stderr,
+never as a traceback: exit 2 for a bad argument, config or input file; ``run``
+has its own codes for a refused start, a fault stop and a recorder failure
+(:mod:`athena_hil.shell.outcome`).  A reader that closes the output pipe early
+(``athena-hil fk ... --json | head``) does not change the exit status.
 """
 
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import math
 import os
@@ -17,8 +21,15 @@ import sys
 
 from athena_hil import config as config_mod
 from athena_hil.config import ConfigError
-
-EXIT_USAGE_ERROR = 2
+from athena_hil.shell.outcome import (
+    EXIT_FAULT_STOP,
+    EXIT_INTERRUPTED,
+    EXIT_OK,
+    EXIT_RECORDER_FAILURE,
+    EXIT_REFUSED,
+    EXIT_USAGE_ERROR,
+    RUN_EXIT_CODES,
+)
 
 
 class UserError(Exception):
@@ -68,16 +79,23 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("run", help="run the bridge: --sim for simulated drives on a virtual CAN bus",
                        description="Run the control loop. With --sim: the in-process drive "
-                                   "simulator and, by default, the paper-table1 scenario.")
+                                   "simulator and, by default, the paper-table1 scenario.",
+                       epilog="exit status: " + "; ".join(f"{code} {text}" for code, text in RUN_EXIT_CODES)
+                              + f"; {EXIT_INTERRUPTED} interrupted before the loop ran. summary.json "
+                              "says the outcome (completed, operator_stop, fault_stop, refused), "
+                              "the stop_category and the first_fault.")
     add_run_arguments(p)
     p.set_defaults(func=_cmd_run)
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from athena_hil.shell.run import RunError, run_main
+    from athena_hil.shell.run import RunError, StartRefused, run_main
 
     try:
         return run_main(args)
+    except StartRefused as exc:
+        print(f"athena-hil run: error: start refused: {exc}", file=sys.stderr)
+        return EXIT_REFUSED
     except RunError as exc:
         raise UserError(str(exc)) from None
 
@@ -212,7 +230,7 @@ def _add_sim_drives(sub: argparse._SubParsersAction) -> None:
 def _cmd_sim_drives(args: argparse.Namespace) -> int:
     import can
 
-    from athena_hil.drivers.base import parse_fault
+    from athena_hil.drivers.faults import parse_fault
     from athena_hil.drivers.simulator import run_simulator
 
     cfg = config_mod.load_config(args.config)
@@ -223,6 +241,7 @@ def _cmd_sim_drives(args: argparse.Namespace) -> int:
         faults = [parse_fault(text, cfg.timing.setpoint_period_s, nodes) for text in args.fault]
     except ValueError as exc:
         raise UserError(f"--fault: {exc}") from None
+    _check_sim_drives_arguments(args, cfg)
     interface = args.interface or cfg.bus.interface
     channel = args.channel or cfg.bus.channel
     print(f"athena-hil sim-drives: nodes {nodes} on {interface} {channel}; Ctrl-C stops",
@@ -237,6 +256,23 @@ def _cmd_sim_drives(args: argparse.Namespace) -> int:
         raise UserError(f"cannot run the simulator on {interface} {channel}: {exc}") from None
     print(f"athena-hil sim-drives: {sim.sync_count} SYNCs served", file=sys.stderr)
     return 0
+
+
+def _check_sim_drives_arguments(args: argparse.Namespace, cfg) -> None:
+    """--duration-s > 0, --bitrate > 0, --initial-q inside the configured joint limits."""
+    if args.duration_s is not None and args.duration_s <= 0:
+        raise UserError(f"--duration-s: found {args.duration_s:g}, expected a number of seconds > 0")
+    if args.bitrate is not None and args.bitrate <= 0:
+        raise UserError(f"--bitrate: found {args.bitrate}, expected bit/s > 0")
+    if args.initial_q is None:
+        return
+    keys = ("q1_mm", "q2_mm", "q3_rad", "q4_rad")
+    for key, q, (lo, hi) in zip(keys, args.initial_q, cfg.limits.joints.position, strict=True):
+        name, unit = key.split("_")
+        if not lo <= q <= hi:
+            raise UserError(f"--initial-q: {name} = {q:g} {unit} is outside the joint limit "
+                            f"limits.joints.{key} = [{lo:g}, {hi:g}] of {cfg.source}; expected a "
+                            "value inside it")
 
 
 # --------------------------------------------------------------------------- stats
@@ -264,7 +300,13 @@ def _cmd_stats(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="athena-hil",
-        description="ATHENA hardware-in-the-loop motor bridge (space mouse -> S-curves -> IKM -> CiA 402)")
+        description="ATHENA hardware-in-the-loop motor bridge (space mouse -> S-curves -> IKM -> CiA 402)",
+        epilog=f"exit status: {EXIT_OK} success (run: ended as asked); {EXIT_USAGE_ERROR} bad "
+               f"arguments, config or input file; {EXIT_UNREACHABLE} ik/fk: unreachable, no tip; "
+               f"run: {EXIT_FAULT_STOP} a fault stopped the robot, {EXIT_REFUSED} start refused, "
+               f"{EXIT_RECORDER_FAILURE} record incomplete (athena-hil run --help); "
+               f"{EXIT_INTERRUPTED} interrupted. A reader that closes the output pipe early "
+               "(| head) does not change the exit status.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for add in _SUBCOMMANDS:
         add(sub)
@@ -274,9 +316,69 @@ def build_parser() -> argparse.ArgumentParser:
 _SUBCOMMANDS = [_add_check_config, _add_ik, _add_fk, _add_run, _add_sim_drives, _add_stats]
 
 
+class _PipeGuard(io.TextIOBase):
+    """stdout or stderr whose reader may go away early (`athena-hil fk ... --json | head`).
+
+    The first BrokenPipeError points the file descriptor at /dev/null (so the
+    interpreter's final flush stays quiet) and drops the output from then on: the
+    command runs to its end and keeps its own exit status.
+    """
+
+    def __init__(self, stream):
+        self.stream = stream
+        self.reader_gone = False
+
+    def write(self, text: str) -> int:
+        if not self.reader_gone:
+            try:
+                return self.stream.write(text)
+            except BrokenPipeError:
+                self._drop()
+        return len(text)
+
+    def flush(self) -> None:
+        if not self.reader_gone:
+            try:
+                self.stream.flush()
+            except BrokenPipeError:
+                self._drop()
+
+    def _drop(self) -> None:
+        self.reader_gone = True
+        try:
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, self.stream.fileno())
+            os.close(devnull)
+        except (OSError, ValueError, io.UnsupportedOperation):   # no file descriptor (captured)
+            pass
+
+    def writable(self) -> bool:
+        return True
+
+    def isatty(self) -> bool:
+        return self.stream.isatty()
+
+    def fileno(self) -> int:
+        return self.stream.fileno()
+
+    @property
+    def encoding(self) -> str:
+        return getattr(self.stream, "encoding", "utf-8")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script; returns the exit code."""
-    args = build_parser().parse_args(argv)
+    saved = sys.stdout, sys.stderr
+    sys.stdout, sys.stderr = _PipeGuard(sys.stdout), _PipeGuard(sys.stderr)
+    try:
+        return _dispatch(build_parser().parse_args(argv))
+    finally:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        sys.stdout, sys.stderr = saved
+
+
+def _dispatch(args: argparse.Namespace) -> int:
     try:
         return args.func(args)
     except (ConfigError, UserError) as exc:
@@ -284,15 +386,7 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE_ERROR
     except KeyboardInterrupt:
         print(f"athena-hil {args.command}: interrupted", file=sys.stderr)
-        return 130
-    except BrokenPipeError:
-        # The reader of our output went away (`athena-hil ik ... | head`): not an error of
-        # ours; point stdout at devnull so the interpreter's final flush stays quiet.
-        try:
-            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        except (OSError, ValueError):   # stdout without a file descriptor (captured)
-            pass
-        return 0
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

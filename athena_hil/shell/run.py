@@ -1,43 +1,67 @@
 """``athena-hil run``: the main job, on the simulated drives or the real robot.
 
-It wires the shell around the loop: configuration, input source, drives (the
-in-process simulator on a virtual bus with ``--sim``, else the configured bus),
-the bumpless start, the recorder, signal handling and the files a run leaves
-(``trajectory.csv``, ``timing.csv``, ``events.csv``, ``can.log``,
-``summary.json``).
+It wires the shell around the loop, in named steps: :func:`plan_run` checks every
+argument before anything starts (a bad one is :class:`RunError`, exit 2, and leaves
+no run directory); :func:`create_run_dir` makes the run's own directory, never
+shared; :func:`start_run` opens the input, starts and enables the drives (the
+in-process simulator on a virtual bus with ``--sim``, else the configured bus) and
+makes the bumpless start (a refusal is :class:`StartRefused`, exit 5); the loop
+runs with the recorder and the signal handling; the end writes ``summary.json``
+with the run's outcome (:mod:`athena_hil.shell.outcome`) and returns its exit
+status.  A run leaves ``trajectory.csv``, ``timing.csv``, ``events.csv``,
+``can.log`` and ``summary.json``.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime as _dt
 import json
 import math
 import os
+import secrets
 import signal
 import sys
 import time
 from pathlib import Path
+from typing import Callable
 
 from athena_hil import config as config_mod
 from athena_hil.config import RobotConfig
-from athena_hil.inputs.sources import INPUT_KINDS, InputError, InputSource, make_input
 from athena_hil.core.kinematics import FKError, Kinematics
-from athena_hil.shell.realtime import apply_realtime, restore_gc
-from athena_hil.shell.recorder import Recorder, RecorderError, prepare_run_dir
 from athena_hil.inputs.scenario import ScenarioError
+from athena_hil.inputs.sources import INPUT_KINDS, InputError, InputSource, make_input
+from athena_hil.shell import outcome as outcome_mod
+from athena_hil.shell.realtime import apply_realtime, restore_gc
+from athena_hil.shell.recorder import Recorder, RecorderError
 from athena_hil.shell.timebase import FixedRateScheduler, MonotonicClock, SteppedClock
 
 LOOP_FAULT_KINDS = ("overrun",)
 DEFAULT_RUNS_DIR = Path("runs")
 SUMMARY_FILE = "summary.json"
-# The run ended (robot stopped, drives disabled) but its record is incomplete: rows lost
-# (e.g. a full disk: the recorder's failure also stopped the robot) or no final summary.
-EXIT_RECORD_INCOMPLETE = 1
+# A --fast run past either bound needs --yes-long: simulated time and disk go fast.
+FAST_RUN_LIMIT_S = 3600.0
+RECORD_LIMIT_BYTES = 1_000_000_000
+# The record size estimate: a CSV value with its comma (about 9.5 bytes on the moving rows
+# of the paper run's trajectory.csv, repr floats reach 24), a can.log line (about 61 bytes).
+BYTES_PER_VALUE = 12
+BYTES_PER_CAN_FRAME = 64
 
 
 class RunError(Exception):
-    """The run cannot start; the message says why and what to do."""
+    """The run cannot start: an argument, the config, a scenario, a replay record or a
+    fault spec is wrong (exit 2); the message says what and what is expected."""
+
+
+class StartRefused(RunError):
+    """The start was refused before the first cycle (exit 5): no input device, drives that
+    do not answer or enable, a measured pose outside the limits, no recorder.
+    ``category`` names what refused (input, drive, pose, recorder)."""
+
+    def __init__(self, message: str, category: str):
+        super().__init__(message)
+        self.category = category
 
 
 def add_run_arguments(p: argparse.ArgumentParser) -> None:
@@ -64,9 +88,69 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="with --sim: inject a simulator fault (repeatable); also "
                         "overrun@TIME[=COUNT] (loop stalls, with or without --sim) and, with "
                         "--input sim-spacemouse, hid_*@TIME[=PARAM] (space-mouse faults)")
-    p.add_argument("--out", metavar="DIR", help="run directory (default runs/<timestamp>/)")
+    p.add_argument("--out", metavar="DIR",
+                   help="run directory, created new (an existing one is refused); default "
+                        "runs/<date>-<time>.<microseconds>-<suffix>/")
     p.add_argument("--fast", action="store_true",
                    help="stepped clock: run as fast as the CPU allows (same code, simulated time)")
+    p.add_argument("--yes-long", action="store_true",
+                   help=f"with --fast: run even past {FAST_RUN_LIMIT_S:g} s of simulated time, "
+                        f"{RECORD_LIMIT_BYTES / 1e9:g} GB of estimated records, or without a "
+                        "duration")
+
+
+# --------------------------------------------------------------------------- the plan
+@dataclasses.dataclass(frozen=True, slots=True)
+class TimedFault:
+    """A ``--fault`` as given, with the tick it acts at."""
+    text: str
+    at_tick: int
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Faults:
+    """The ``--fault`` options, by who injects them."""
+    drive: tuple            # drivers FaultSpec: the simulator's
+    loop: tuple             # loop LoopFault: stalls of the loop itself
+    hid: tuple              # sim.hid HidFault: the simulated space mouse's
+    timed: tuple[TimedFault, ...]
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class RunPlan:
+    """Everything a run needs, checked before anything starts."""
+    cfg: RobotConfig
+    kin: Kinematics
+    inputs: InputSource                         # made, not opened
+    faults: Faults
+    duration_ticks: int | None                  # None: until stopped
+    sim_tip_mm: tuple[float, float, float] | None   # where the simulated drives stand
+    mode: str                                   # "sim stepped", "hardware real-time", ...
+
+
+def plan_run(args: argparse.Namespace) -> RunPlan:
+    """Check every argument, the config and the input files; nothing is started or created.
+    Raises :class:`RunError` naming what is wrong."""
+    cfg = config_mod.load_config(args.config)
+    if args.rate_hz is not None:
+        cfg = cfg.with_rate(args.rate_hz)
+    if args.sim_initial_tip and not args.sim:
+        raise RunError("--sim-initial-tip needs --sim")
+    kin = Kinematics.from_config(cfg)
+    faults = _parse_faults(args.fault, cfg, args.sim)
+    inputs = _make_input(args, cfg, faults.hid)
+    duration_s = args.duration if args.duration is not None else inputs.duration_s
+    duration_ticks = _duration_ticks(duration_s, cfg)
+    sim_tip = _sim_start_tip(args, cfg, kin, getattr(inputs, "scenario", None)) if args.sim else None
+    if args.fast and not args.yes_long:
+        _check_fast_run_size(cfg, duration_ticks, args.sim)
+    for w in cfg.warnings:
+        if "placeholder" in w:
+            print(f"warning: {w}", file=sys.stderr)
+    for line in _fault_time_warnings(faults, duration_ticks, cfg):
+        print(f"warning: {line}", file=sys.stderr)
+    mode = ("sim" if args.sim else "hardware") + (" stepped" if args.fast else " real-time")
+    return RunPlan(cfg, kin, inputs, faults, duration_ticks, sim_tip, mode)
 
 
 def _duration_ticks(duration_s: float | None, cfg: RobotConfig) -> int | None:
@@ -77,33 +161,32 @@ def _duration_ticks(duration_s: float | None, cfg: RobotConfig) -> int | None:
     return round(duration_s / cfg.timing.setpoint_period_s)
 
 
-def _parse_faults(specs: list[str], cfg: RobotConfig, sim: bool):
+def _parse_faults(specs: list[str], cfg: RobotConfig, sim: bool) -> Faults:
     """Split --fault strings into simulator faults, faults of the loop itself and faults
     of the simulated space mouse."""
-    from athena_hil.drivers.base import parse_fault
+    from athena_hil.drivers.faults import parse_fault_for_config
 
-    drive_faults, loop_faults, hid_faults = [], [], []
-    t_s = cfg.timing.setpoint_period_s
+    drive, loop, hid, timed = [], [], [], []
     for text in specs:
         kind = text.split("@", 1)[0]
-        if kind in LOOP_FAULT_KINDS:
-            loop_faults.append(_parse_loop_fault(text, cfg))
-            continue
-        if kind.startswith("hid_"):
-            from athena_hil.sim.hid import parse_hid_fault
-
-            try:
-                hid_faults.append(parse_hid_fault(text, t_s))
-            except ValueError as exc:
-                raise RunError(f"--fault {text!r}: {exc}") from None
-            continue
-        if not sim:
-            raise RunError(f"--fault {text!r}: simulator faults need --sim")
         try:
-            drive_faults.append(parse_fault(text, t_s))
+            if kind in LOOP_FAULT_KINDS:
+                fault = _parse_loop_fault(text, cfg)
+                loop.append(fault)
+            elif kind.startswith("hid_"):
+                from athena_hil.sim.hid import parse_hid_fault
+
+                fault = parse_hid_fault(text, cfg.timing.setpoint_period_s)
+                hid.append(fault)
+            elif not sim:
+                raise RunError(f"--fault {text!r}: simulator faults need --sim")
+            else:
+                fault = parse_fault_for_config(text, cfg)
+                drive.append(fault)
         except ValueError as exc:
             raise RunError(f"--fault {text!r}: {exc}") from None
-    return drive_faults, loop_faults, tuple(hid_faults)
+        timed.append(TimedFault(text, fault.at_tick))
+    return Faults(tuple(drive), tuple(loop), tuple(hid), tuple(timed))
 
 
 def _parse_loop_fault(text: str, cfg: RobotConfig):
@@ -124,6 +207,24 @@ def _parse_loop_fault(text: str, cfg: RobotConfig):
     return LoopFault("overrun", round(at_s / cfg.timing.setpoint_period_s), count=n)
 
 
+def _fault_time_warnings(faults: Faults, duration_ticks: int | None, cfg: RobotConfig) -> list[str]:
+    """A line for each fault that comes at or after the end of the run (it acts at most on
+    the final stop); the simulator's faults say so in their own words."""
+    from athena_hil.drivers.faults import fault_time_warning
+
+    if duration_ticks is None:
+        return []
+    t_s = cfg.timing.setpoint_period_s
+    lines = [w for w in (fault_time_warning(f, duration_ticks, t_s) for f in faults.drive) if w]
+    for timed in faults.timed:
+        kind = timed.text.split("@", 1)[0]
+        if (kind in LOOP_FAULT_KINDS or kind.startswith("hid_")) and timed.at_tick >= duration_ticks:
+            lines.append(f"fault {timed.text} comes at {timed.at_tick * t_s:g} s, not before the "
+                         f"end of the run at {duration_ticks * t_s:g} s: it acts at most on the "
+                         "stop, if at all")
+    return lines
+
+
 def _make_input(args, cfg: RobotConfig, hid_faults=()) -> InputSource:
     kind = args.input or ("replay" if args.replay else "scenario" if args.sim else "spacemouse")
     if kind == "sim-spacemouse" and not args.sim:
@@ -136,13 +237,386 @@ def _make_input(args, cfg: RobotConfig, hid_faults=()) -> InputSource:
         raise RunError(str(exc)) from None
 
 
-def _out_dir(args) -> Path:
-    if args.out:
-        return Path(args.out)
-    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    return DEFAULT_RUNS_DIR / stamp
+def _sim_start_tip(args, cfg: RobotConfig, kin: Kinematics, scenario) -> tuple[float, float, float]:
+    """Where the simulated drives stand: --sim-initial-tip, the scenario's or the config's
+    initial tip; refused if not finite or unreachable, and a scenario's also outside the
+    limits (a scripting error; --sim-initial-tip stands for drives found elsewhere: the
+    bumpless start refuses those)."""
+    scenario_tip = scenario.initial_tip_mm if scenario is not None else None
+    tip = args.sim_initial_tip or scenario_tip or cfg.initial_tip_mm
+    source = ("--sim-initial-tip" if args.sim_initial_tip else
+              f"{args.scenario}: key 'initial_tip_mm'" if scenario_tip else
+              f"{cfg.source}: key 'initial_tip_mm'")
+    if not all(math.isfinite(c) for c in tip):
+        raise RunError(f"{source}: found {list(tip)} mm, expected three finite numbers (mm)")
+    diag = kin.diagnose(tip)
+    if not diag.reachable:
+        raise RunError(f"{source}: {list(tip)} mm is unreachable: "
+                       f"{', '.join(diag.conditions) or 'on a boundary'}")
+    if scenario_tip and not args.sim_initial_tip:
+        from athena_hil.core.watchdog import Watchdog
+
+        problems = Watchdog(cfg, kin).check_pose(tip, 0.0)
+        if problems:
+            raise RunError(f"{source}: {list(tip)} mm is outside the limits: "
+                           f"{'; '.join(problems)}; expected a start tip inside them")
+    return tuple(float(c) for c in tip)
 
 
+def estimated_record_bytes(cfg: RobotConfig, cycles: int, *, can_log: bool) -> int:
+    """About how many bytes a run of ``cycles`` cycles records: every value of the per-cycle
+    streams (trajectory.csv, timing.csv) and, with ``can_log``, the frames of a cycle (SYNC,
+    an RPDO and a TPDO per drive, one more for heartbeats and the rest)."""
+    from athena_hil.shell.records import EVENTS, STREAMS
+
+    values = sum(len(s.columns) for s in STREAMS if s is not EVENTS)
+    frames = 2 + 2 * len(cfg.drives.axes) if can_log else 0
+    return cycles * (values * BYTES_PER_VALUE + frames * BYTES_PER_CAN_FRAME)
+
+
+def _check_fast_run_size(cfg: RobotConfig, duration_ticks: int | None, sim: bool) -> None:
+    """A --fast run past an hour of simulated time or a gigabyte of records needs --yes-long."""
+    if duration_ticks is None:
+        raise RunError("--fast without a duration (a space-mouse run) goes on at CPU speed "
+                       "until Ctrl-C; give --duration S, or add --yes-long")
+    sim_s = duration_ticks * cfg.timing.setpoint_period_s
+    size = estimated_record_bytes(cfg, duration_ticks + 1, can_log=sim)
+    if sim_s > FAST_RUN_LIMIT_S or size > RECORD_LIMIT_BYTES:
+        raise RunError(f"--fast: {sim_s:g} s of simulated time ({duration_ticks} cycles, about "
+                       f"{size / 1e9:.2g} GB of records), expected at most {FAST_RUN_LIMIT_S:g} s "
+                       f"and {RECORD_LIMIT_BYTES / 1e9:g} GB; add --yes-long to run it")
+
+
+# --------------------------------------------------------------------------- the run directory
+def default_run_name(now: _dt.datetime, suffix: str) -> str:
+    """``YYYYmmdd-HHMMSS.ffffff-SUFFIX``: sorts by start time; the suffix tells apart runs
+    started in the same microsecond."""
+    return f"{now:%Y%m%d-%H%M%S.%f}-{suffix}"
+
+
+def create_run_dir(out: str | None) -> Path:
+    """The run's own new directory, created exclusively (mkdir, never exist_ok): ``--out``
+    if given (refused if it exists), else a unique name under runs/ (retried on a clash)."""
+    if out:
+        path = Path(out)
+        _make_parent(path)
+        try:
+            path.mkdir()
+        except FileExistsError:
+            raise RunError(_existing_out_message(path)) from None
+        except OSError as exc:
+            raise RunError(f"--out {path}: cannot create the run directory: "
+                           f"{exc.strerror or exc}") from None
+        return path
+    for _ in range(100):
+        path = DEFAULT_RUNS_DIR / default_run_name(_dt.datetime.now(), secrets.token_hex(3))
+        _make_parent(path)
+        try:
+            path.mkdir()
+            return path
+        except FileExistsError:
+            continue
+        except OSError as exc:
+            raise RunError(f"cannot create the run directory {path}: {exc.strerror or exc}") from None
+    raise RunError(f"cannot find a new run directory name under {DEFAULT_RUNS_DIR}/; give --out DIR")
+
+
+def _make_parent(path: Path) -> None:
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise RunError(f"cannot create {path.parent}/ for the run directory {path.name}: "
+                       f"{exc.strerror or exc}") from None
+
+
+def _existing_out_message(path: Path) -> str:
+    if not path.is_dir():
+        return f"--out {path}: exists and is not a directory; expected a new directory"
+    if any(path.iterdir()):
+        return (f"run directory {path} already holds a run; choose another --out "
+                "(runs are never overwritten)")
+    return (f"--out {path}: the directory exists already; expected a new path (a run creates "
+            "its own directory, never shared)")
+
+
+def _remove_if_empty(path: Path) -> bool:
+    """True if ``path`` is gone: a run that could not start leaves no empty directory."""
+    try:
+        path.rmdir()
+        return True
+    except OSError:
+        return not path.exists()
+
+
+# --------------------------------------------------------------------------- the start
+@dataclasses.dataclass(frozen=True, slots=True)
+class StartedRun:
+    """Input open, drives enabled at ``q_meas``, the bumpless start tip."""
+    drives: object
+    close_drives: Callable[[], None]
+    q_meas: tuple[float, ...]
+    can_log: object | None      # the simulator's can.log writer (frames, frames_lost, error)
+    tip0_mm: tuple[float, float, float]
+
+
+def start_run(args, plan: RunPlan, out: Path) -> StartedRun:
+    """Open the input, start and enable the drives, check the measured pose; on a refusal
+    everything opened is closed again and :class:`StartRefused` says why."""
+    try:
+        plan.inputs.open(0.0)    # a missing space mouse refuses the run before the drives are enabled
+    except InputError as exc:
+        raise StartRefused(str(exc), "input") from None
+    try:
+        drives, close_drives, q_meas, can_log = _start_drives(args, plan, out)
+    except BaseException:
+        plan.inputs.close()
+        raise
+    try:
+        tip0 = bumpless_start(plan.cfg, plan.kin, q_meas)
+    except BaseException:
+        close_drives()
+        plan.inputs.close()
+        raise
+    return StartedRun(drives, close_drives, tuple(q_meas), can_log, tip0)
+
+
+def _start_drives(args, plan: RunPlan, out: Path):
+    """The drive system, configured and enabled; returns (drives, closer, measured q, the
+    simulator's can.log writer or None)."""
+    from athena_hil.drivers.base import DriveError
+
+    cfg = plan.cfg
+    if args.sim:
+        from athena_hil.drivers.simsystem import start_simulated_system
+
+        q123 = plan.kin.ik(plan.sim_tip_mm)
+        drives, handle = start_simulated_system(
+            cfg, initial_q=(*map(float, q123), 0.0), faults=plan.faults.drive,
+            log_path=out / "can.log", stepped=args.fast)
+        closer, can_log = handle.close, handle.log
+    else:
+        from athena_hil.drivers.master import CiA402Drives
+
+        try:
+            drives = CiA402Drives.from_config(cfg)
+        except DriveError as exc:
+            raise StartRefused(str(exc), "drive") from None
+        closer, can_log = drives.close, None
+    try:
+        drives.configure()
+        q_meas = drives.enable(0)
+    except DriveError as exc:
+        closer()
+        raise StartRefused(f"drive start-up failed: {exc}", "drive") from None
+    return drives, closer, q_meas, can_log
+
+
+def bumpless_start(cfg: RobotConfig, kin: Kinematics, q_meas) -> tuple[float, float, float]:
+    """The tip of the measured joint positions (FK); refuses poses outside reach or limits."""
+    from athena_hil.core.watchdog import Watchdog
+
+    q123 = [float(c) for c in q_meas[:3]]
+    if not all(math.isfinite(c) for c in q_meas):
+        raise StartRefused(f"the drives report non-finite positions {list(q_meas)}; "
+                           "refusing to enable", "pose")
+    try:
+        tip = tuple(float(c) for c in kin.fk(q123, tip_guess_mm=cfg.initial_tip_mm))
+    except FKError as exc:
+        raise StartRefused(f"measured pose q = {q123} has no reachable tip: {exc}; "
+                           "refusing to enable", "pose") from None
+    problems = Watchdog(cfg, kin).check_pose(tip, float(q_meas[3]))
+    if problems:
+        raise StartRefused(f"measured pose q = {[round(c, 6) for c in q_meas]} (tip "
+                           f"{[round(c, 3) for c in tip]} mm) is outside the limits: "
+                           f"{'; '.join(problems)}; refusing to enable", "pose")
+    return tip
+
+
+def _leave_refused(out: Path, args, plan: RunPlan, exc: StartRefused) -> StartRefused:
+    """The run directory after a refused start: removed if the start wrote nothing, else
+    kept with a summary.json whose outcome is ``refused``; returns the error to raise."""
+    if _remove_if_empty(out):
+        return exc
+    summary = {"ended": True, **outcome_mod.refused(exc.category).as_json(),
+               "refused": str(exc), **_plan_facts(args, plan)}
+    try:
+        write_summary(out, summary)
+    except OSError:
+        return exc
+    return StartRefused(f"{exc}; {out}/ keeps what the start wrote (summary.json: refused)",
+                        exc.category)
+
+
+# --------------------------------------------------------------------------- the loop
+@dataclasses.dataclass(frozen=True, slots=True)
+class EndedRun:
+    """What the loop left: its result, the loop (its mapper's counters), the recorder's
+    report and the facts written at the start."""
+    result: object              # shell.loop.RunResult
+    loop: object                # shell.loop.ControlLoop
+    record_report: dict
+    facts: dict
+
+
+def run_main(args: argparse.Namespace) -> int:
+    """Run the main job; returns the exit status (:mod:`athena_hil.shell.outcome`: 0 the
+    run ended as asked, 4 a fault stopped it, 6 its record is incomplete).
+
+    An argument, the config or an input file that is wrong raises :class:`RunError`
+    before anything starts (exit 2, no run directory).  A refused start raises
+    :class:`StartRefused` (exit 5); its run directory is removed, or kept with a
+    summary.json saying ``refused`` if the start wrote something (the simulator's can.log).
+    A full disk during the run is a recorder failure: the robot makes a controlled stop.
+    """
+    plan = plan_run(args)
+    out = create_run_dir(args.out)
+    try:
+        started = start_run(args, plan, out)
+        ended = _run_loop(args, plan, started, out)
+    except StartRefused as exc:
+        raise _leave_refused(out, args, plan, exc) from None
+    except BaseException:
+        _remove_if_empty(out)
+        raise
+    return _finish(out, started, ended)
+
+
+def _run_loop(args, plan: RunPlan, started: StartedRun, out: Path) -> EndedRun:
+    """The recorder, the real-time settings, the start summary, then the loop until it has
+    stopped the robot; the input, the drives and the recorder are closed on every way out."""
+    # The loop pulls in every stage; imported here so other subcommands start fast.
+    from athena_hil.shell.loop import ControlLoop
+    from athena_hil.shell.records import STREAMS
+
+    cfg = plan.cfg
+    recorder = None
+    try:
+        try:
+            recorder = Recorder(out, STREAMS)
+        except RecorderError as exc:
+            raise StartRefused(f"the recorder cannot start: {exc}", "recorder") from None
+        applied, problems = apply_realtime(cfg.loop.realtime)
+        for line in problems:
+            print(f"warning: real-time: {line}", file=sys.stderr)
+        clock = SteppedClock() if args.fast else MonotonicClock()
+        period_ns = round(cfg.timing.setpoint_period_s * 1e9)
+        start_ns = clock.now_ns() + period_ns
+        scheduler = FixedRateScheduler(clock, period_ns, round(cfg.loop.spin_margin_s * 1e9), start_ns)
+        plan.inputs.set_start_time(start_ns * 1e-9)
+        facts = {"ended": False, "outcome": None, **_plan_facts(args, plan),
+                 "start_tip_mm": list(started.tip0_mm), "start_q": list(started.q_meas),
+                 "realtime_applied": applied, "realtime_problems": problems,
+                 "monotonic_to_wall_offset_ns": time.time_ns() - time.monotonic_ns()}
+        # What the tools need to read the records, on disk before the first cycle: a run
+        # killed outright (SIGKILL, power) keeps this one, marked "ended": false.
+        try:
+            write_summary(out, facts)
+        except OSError as exc:
+            raise StartRefused(f"cannot write {out / SUMMARY_FILE}: {exc.strerror or exc}",
+                               "recorder") from None
+        status = _StatusLine(cfg) if sys.stdout.isatty() else None
+        print(f"run: started, recording to {out}/ (Ctrl-C stops)", flush=True)
+        with _Signals() as signals:
+            loop = ControlLoop(cfg, plan.kin, plan.inputs, started.drives, recorder, scheduler,
+                               start_tip_mm=started.tip0_mm, start_q=started.q_meas,
+                               duration_ticks=plan.duration_ticks, stop_request=signals,
+                               status=status, loop_faults=plan.faults.loop)
+            result = loop.run()
+        if status is not None:
+            status.end()
+    finally:
+        restore_gc(cfg.loop.realtime)
+        plan.inputs.close()
+        started.close_drives()
+        record_report = recorder.close() if recorder is not None else None
+    return EndedRun(result, loop, record_report, facts)
+
+
+def _plan_facts(args, plan: RunPlan) -> dict:
+    """The summary.json keys known before the start (what the tools need to read a record)."""
+    t = plan.cfg.timing
+    return {"input": plan.inputs.name, "mode": plan.mode, "config": str(plan.cfg.source),
+            "rate_hz": t.rate_hz, "setpoint_period_s": t.setpoint_period_s,
+            "input_period_s": t.input_period_s, "accel_time_s": t.accel_time_s,
+            "faults": list(args.fault)}
+
+
+# --------------------------------------------------------------------------- the end
+def _finish(out: Path, started: StartedRun, ended: EndedRun) -> int:
+    """Classify the run, print and write its summary; returns the exit status."""
+    report, can_log = ended.record_report, started.can_log
+    complete = report["records_lost"] == 0 and not (can_log is not None and can_log.error)
+    outcome = outcome_mod.classify(ended.result, record_complete=complete)
+    summary = {**ended.facts, **_result_facts(ended, started), **outcome.as_json(), "ended": True}
+    _print_summary(out, summary, outcome)
+    if can_log is not None and can_log.error:
+        print(f"athena-hil run: error: {can_log.error}: {can_log.frames_lost} frames not logged",
+              file=sys.stderr)
+    try:
+        write_summary(out, summary)
+    except OSError as exc:   # e.g. the disk that filled up during the run
+        print(f"athena-hil run: error: cannot write {out / SUMMARY_FILE}: "
+              f"{exc.strerror or exc}; the one written at start remains", file=sys.stderr)
+        return outcome.with_record_incomplete().exit_code
+    return outcome.exit_code
+
+
+def _result_facts(ended: EndedRun, started: StartedRun) -> dict:
+    """The summary.json keys of what the loop did."""
+    r, t_s = ended.result, ended.loop.cfg.timing.setpoint_period_s
+    can_log = started.can_log
+    return {
+        "final_tip_mm": list(r.final_tip_mm),
+        "final_q": list(r.final_q),
+        "cycles": r.cycles,
+        "overruns": r.overruns,
+        "skipped_deadlines": r.skipped_deadlines,
+        "max_abs_accel_mm_s2": max(r.max_abs_accel_mm_s2),
+        "max_abs_accel_per_axis_mm_s2": list(r.max_abs_accel_mm_s2),
+        "watchdog_events": [{"time_s": ev.tick * t_s, "tick": ev.tick, "kind": ev.kind,
+                             "detail": ev.detail, "node_id": ev.node_id} for ev in r.events],
+        "stop_reason": r.stop_reason,
+        "standstill_time_s": None if r.standstill_tick is None else r.standstill_tick * t_s,
+        "setpoints_sent": r.setpoints_sent,
+        "setpoints_held": r.setpoints_held,
+        "records": ended.record_report,
+        "drive_counters": dict(started.drives.counters),
+        "can_log": None if can_log is None else {
+            "frames": can_log.frames, "frames_lost": can_log.frames_lost, "error": can_log.error},
+        # Deflection values outside [-1, 1] (clamped) and NaN/inf (zeroed), by the mapper.
+        "input_clamped": ended.loop.mapper.clamped_count,
+        "input_non_finite": ended.loop.mapper.nan_count,
+    }
+
+
+def write_summary(out: Path, summary: dict) -> None:
+    """Replace ``out/summary.json`` atomically: a reader (or a kill) never sees half a file."""
+    tmp = out / (SUMMARY_FILE + ".tmp")
+    try:
+        tmp.write_text(json.dumps(summary, indent=2) + "\n")
+        os.replace(tmp, out / SUMMARY_FILE)
+    except OSError:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def _print_summary(out: Path, s: dict, outcome: outcome_mod.Outcome) -> None:
+    tip = ", ".join(f"{c:.3f}" for c in s["final_tip_mm"])
+    print(f"run: {s['mode']}, input {s['input']}, {s['cycles']} cycles at {s['rate_hz']:g} Hz, "
+          f"{s['overruns']} overruns")
+    print(f"final tip: [{tip}] mm; max |a| = {s['max_abs_accel_mm_s2']:.3f} mm/s^2")
+    still = s["standstill_time_s"]
+    print(f"stop: {s['stop_reason']}; "
+          + (f"at standstill at {still:.3f} s" if still is not None else "no controlled standstill")
+          + f"; watchdog events: {len(s['watchdog_events'])}")
+    for ev in s["watchdog_events"][:10]:
+        print(f"  {ev['time_s']:8.3f} s  {ev['kind']}: {ev['detail']}")
+    rec = s["records"] or {}
+    print(f"records lost: {rec.get('records_lost')}; files in {out}/")
+    print(f"outcome: {outcome.describe()}")
+
+
+# --------------------------------------------------------------------------- helpers of the loop
 class _Signals:
     """SIGINT/SIGTERM become a stop request named after the signal."""
 
@@ -184,241 +658,3 @@ class _StatusLine:
     @staticmethod
     def end() -> None:
         sys.stdout.write("\n")
-
-
-def _start_drives(args, cfg: RobotConfig, kin: Kinematics, scenario_tip, drive_faults, out: Path):
-    """The drive system, configured and enabled; returns (drives, closer, measured q, the
-    simulator's can.log writer or None)."""
-    from athena_hil.drivers.base import DriveError
-
-    if args.sim:
-        from athena_hil.drivers.simulator import start_simulated_system
-
-        tip = args.sim_initial_tip or scenario_tip or cfg.initial_tip_mm
-        source = ("--sim-initial-tip" if args.sim_initial_tip else
-                  f"{args.scenario}: key 'initial_tip_mm'" if scenario_tip else
-                  f"{cfg.source}: key 'initial_tip_mm'")
-        diag = kin.diagnose(tip)
-        if not diag.reachable:
-            raise RunError(f"{source}: {list(tip)} mm is unreachable: "
-                           f"{', '.join(diag.conditions) or 'on a boundary'}")
-        if scenario_tip and not args.sim_initial_tip:
-            # A scenario's start tip is checked before any drive starts (a scripting error);
-            # --sim-initial-tip stands for drives found elsewhere: the bumpless start refuses.
-            from athena_hil.core.watchdog import Watchdog
-
-            problems = Watchdog(cfg, kin).check_pose(tip, 0.0)
-            if problems:
-                raise RunError(f"{source}: {list(tip)} mm is outside the limits: "
-                               f"{'; '.join(problems)}; expected a start tip inside them")
-        q123 = kin.ik(tip)
-        drives, handle = start_simulated_system(
-            cfg, initial_q=(*map(float, q123), 0.0), faults=drive_faults,
-            log_path=out / "can.log", stepped=args.fast)
-        closer, can_log = handle.close, handle.log
-    else:
-        from athena_hil.drivers.cia402 import CiA402Drives
-
-        try:
-            drives = CiA402Drives.from_config(cfg)
-        except DriveError as exc:
-            raise RunError(str(exc)) from None
-        closer, can_log = drives.close, None
-    try:
-        drives.configure()
-        q_meas = drives.enable(0)
-    except DriveError as exc:
-        closer()
-        raise RunError(f"drive start-up failed: {exc}") from None
-    return drives, closer, q_meas, can_log
-
-
-def bumpless_start(cfg: RobotConfig, kin: Kinematics, q_meas) -> tuple[float, float, float]:
-    """The tip of the measured joint positions (FK); refuses poses outside reach or limits."""
-    from athena_hil.core.watchdog import Watchdog
-
-    q123 = [float(c) for c in q_meas[:3]]
-    if not all(math.isfinite(c) for c in q_meas):
-        raise RunError(f"the drives report non-finite positions {list(q_meas)}; refusing to enable")
-    try:
-        tip = tuple(float(c) for c in kin.fk(q123, tip_guess_mm=cfg.initial_tip_mm))
-    except FKError as exc:
-        raise RunError(f"measured pose q = {q123} has no reachable tip: {exc}; refusing to enable") from None
-    problems = Watchdog(cfg, kin).check_pose(tip, float(q_meas[3]))
-    if problems:
-        raise RunError(f"measured pose q = {[round(c, 6) for c in q_meas]} (tip "
-                       f"{[round(c, 3) for c in tip]} mm) is outside the limits: "
-                       f"{'; '.join(problems)}; refusing to enable")
-    return tip
-
-
-def run_main(args: argparse.Namespace) -> int:
-    """Run the main job; returns the exit code.
-
-    0: the run ended and its record is complete.  1 (:data:`EXIT_RECORD_INCOMPLETE`): the
-    run ended (robot stopped, drives disabled) but rows or can.log frames were lost or the
-    final summary.json could not be written, e.g. a full disk (whose recorder failure is a
-    stop request: the robot makes a controlled stop).  A run that cannot start raises
-    :class:`RunError` (exit 2 from the command line).
-    """
-    # The loop pulls in every stage; imported here so other subcommands start fast.
-    from athena_hil.shell.loop import STREAMS, ControlLoop
-
-    cfg = config_mod.load_config(args.config)
-    if args.rate_hz is not None:
-        cfg = cfg.with_rate(args.rate_hz)
-    if args.sim_initial_tip and not args.sim:
-        raise RunError("--sim-initial-tip needs --sim")
-    kin = Kinematics.from_config(cfg)
-    drive_faults, loop_faults, hid_faults = _parse_faults(args.fault, cfg, args.sim)
-    inputs = _make_input(args, cfg, hid_faults)
-    scenario = getattr(inputs, "scenario", None)
-    duration_s = args.duration if args.duration is not None else inputs.duration_s
-    duration_ticks = _duration_ticks(duration_s, cfg)
-    out = _out_dir(args)
-    try:
-        prepare_run_dir(out)
-    except RecorderError as exc:
-        raise RunError(str(exc)) from None
-    for w in cfg.warnings:
-        if "placeholder" in w:
-            print(f"warning: {w}", file=sys.stderr)
-
-    try:
-        inputs.open(0.0)    # a missing space mouse refuses the run before the drives are enabled
-    except InputError as exc:
-        _remove_if_empty(out)
-        raise RunError(str(exc)) from None
-    try:
-        drives, close_drives, q_meas, can_log = _start_drives(
-            args, cfg, kin, scenario.initial_tip_mm if scenario else None, drive_faults, out)
-    except BaseException:
-        inputs.close()
-        _remove_if_empty(out)
-        raise
-    recorder = None
-    try:
-        tip0 = bumpless_start(cfg, kin, q_meas)
-        clock = SteppedClock() if args.fast else MonotonicClock()
-        recorder = Recorder(out, STREAMS)
-        applied, problems = apply_realtime(cfg.loop.realtime)
-        for line in problems:
-            print(f"warning: real-time: {line}", file=sys.stderr)
-        period_ns = round(cfg.timing.setpoint_period_s * 1e9)
-        start_ns = clock.now_ns() + period_ns
-        scheduler = FixedRateScheduler(clock, period_ns, round(cfg.loop.spin_margin_s * 1e9), start_ns)
-        inputs.set_start_time(start_ns * 1e-9)
-        status = _StatusLine(cfg) if sys.stdout.isatty() else None
-        offset_ns = time.time_ns() - time.monotonic_ns()
-        # What the tools need to read the records, on disk before the first cycle: a run
-        # killed outright (SIGKILL, power) keeps this one, marked "ended": false.
-        static = {
-            "ended": False, "start_tip_mm": list(tip0), "start_q": list(q_meas),
-            "input": inputs.name,
-            "mode": ("sim" if args.sim else "hardware") + (" stepped" if args.fast else " real-time"),
-            "config": str(cfg.source), "rate_hz": cfg.timing.rate_hz,
-            "setpoint_period_s": cfg.timing.setpoint_period_s,
-            "input_period_s": cfg.timing.input_period_s, "accel_time_s": cfg.timing.accel_time_s,
-            "faults": list(args.fault), "realtime_applied": applied,
-            "realtime_problems": problems, "monotonic_to_wall_offset_ns": offset_ns,
-        }
-        try:
-            write_summary(out, static)
-        except OSError as exc:
-            raise RunError(f"cannot write {out / SUMMARY_FILE}: {exc.strerror or exc}") from None
-        with _Signals() as signals:
-            loop = ControlLoop(cfg, kin, inputs, drives, recorder, scheduler,
-                               start_tip_mm=tip0, start_q=q_meas, duration_ticks=duration_ticks,
-                               stop_request=signals, status=status, loop_faults=loop_faults)
-            result = loop.run()
-        if status is not None:
-            status.end()
-    finally:
-        restore_gc(cfg.loop.realtime)
-        inputs.close()
-        close_drives()
-        record_report = recorder.close() if recorder is not None else None
-
-    summary = {
-        "final_tip_mm": list(result.final_tip_mm),
-        "start_tip_mm": list(tip0),
-        "start_q": list(q_meas),
-        "final_q": list(result.final_q),
-        "cycles": result.cycles,
-        "overruns": result.overruns,
-        "skipped_deadlines": result.skipped_deadlines,
-        "max_abs_accel_mm_s2": max(result.max_abs_accel_mm_s2),
-        "max_abs_accel_per_axis_mm_s2": list(result.max_abs_accel_mm_s2),
-        "watchdog_events": [{"time_s": ev.tick * cfg.timing.setpoint_period_s, "tick": ev.tick,
-                             "kind": ev.kind, "detail": ev.detail} for ev in result.events],
-        "stop_reason": result.stop_reason,
-        "standstill_time_s": (None if result.standstill_tick is None
-                              else result.standstill_tick * cfg.timing.setpoint_period_s),
-        "setpoints_sent": result.setpoints_sent,
-        "setpoints_held": result.setpoints_held,
-        "records": record_report,
-        "drive_counters": dict(drives.counters),
-        "can_log": None if can_log is None else {
-            "frames": can_log.frames, "frames_lost": can_log.frames_lost, "error": can_log.error},
-        "input": inputs.name,
-        # Deflection values outside [-1, 1] (clamped) and NaN/inf (zeroed), by the mapper.
-        "input_clamped": loop.mapper.clamped_count,
-        "input_non_finite": loop.mapper.nan_count,
-        "mode": ("sim" if args.sim else "hardware") + (" stepped" if args.fast else " real-time"),
-        "config": str(cfg.source),
-        "rate_hz": cfg.timing.rate_hz,
-        "setpoint_period_s": cfg.timing.setpoint_period_s,
-        "input_period_s": cfg.timing.input_period_s,
-        "accel_time_s": cfg.timing.accel_time_s,
-        "faults": list(args.fault),
-        "realtime_applied": applied,
-        "realtime_problems": problems,
-        "monotonic_to_wall_offset_ns": offset_ns,
-    }
-    summary["ended"] = True
-    _print_summary(out, summary)
-    if can_log is not None and can_log.error:
-        print(f"athena-hil run: error: {can_log.error}: {can_log.frames_lost} frames not logged",
-              file=sys.stderr)
-    try:
-        write_summary(out, summary)
-    except OSError as exc:   # e.g. the disk that filled up during the run
-        print(f"athena-hil run: error: cannot write {out / SUMMARY_FILE}: "
-              f"{exc.strerror or exc}; the one written at start remains", file=sys.stderr)
-        return EXIT_RECORD_INCOMPLETE
-    lost = record_report["records_lost"] if record_report else 0
-    return 0 if lost == 0 and not (can_log and can_log.error) else EXIT_RECORD_INCOMPLETE
-
-
-def write_summary(out: Path, summary: dict) -> None:
-    """Replace ``out/summary.json`` atomically: a reader (or a kill) never sees half a file."""
-    tmp = out / (SUMMARY_FILE + ".tmp")
-    try:
-        tmp.write_text(json.dumps(summary, indent=2) + "\n")
-        os.replace(tmp, out / SUMMARY_FILE)
-    except OSError:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
-def _remove_if_empty(path: Path) -> None:
-    """A run that could not start leaves no empty run directory behind."""
-    try:
-        path.rmdir()
-    except OSError:
-        pass
-
-
-def _print_summary(out: Path, s: dict) -> None:
-    tip = ", ".join(f"{c:.3f}" for c in s["final_tip_mm"])
-    print(f"run: {s['mode']}, input {s['input']}, {s['cycles']} cycles at {s['rate_hz']:g} Hz, "
-          f"{s['overruns']} overruns")
-    print(f"final tip: [{tip}] mm; max |a| = {s['max_abs_accel_mm_s2']:.3f} mm/s^2")
-    still = s["standstill_time_s"]
-    print(f"stop: {s['stop_reason']}; "
-          + (f"at standstill at {still:.3f} s" if still is not None else "no controlled standstill")
-          + f"; watchdog events: {len(s['watchdog_events'])}")
-    for ev in s["watchdog_events"][:10]:
-        print(f"  {ev['time_s']:8.3f} s  {ev['kind']}: {ev['detail']}")
-    rec = s["records"] or {}
-    print(f"records lost: {rec.get('records_lost')}; files in {out}/")
