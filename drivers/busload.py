@@ -1,7 +1,10 @@
-"""CAN bus load of the cyclic traffic, from the configuration alone.
+"""CAN bus load and the cyclic schedule of the traffic, from the configuration alone.
 
-Pure arithmetic with no CAN import, so config validation can use it.  The load
-is the worst case: every frame counted with the maximum number of stuff bits.
+This module owns the schedule (feedback TPDOs every n-th SYNC, the master's
+heartbeat every m-th cycle) and the worst-case bus load of that traffic.  Pure
+arithmetic with no CAN import and no import from this package, so config
+validation can use it.  The load is the worst case: every frame counted with
+the maximum number of stuff bits.
 
 Worst-case length of a CAN 2.0A (11-bit identifier) data frame with ``n`` data
 bytes (Davis, Burns, Bril, Lukkien 2007, "Controller Area Network schedulability
@@ -24,7 +27,7 @@ from dataclasses import dataclass
 WARN_FRACTION = 0.5      # config validation warns above this load
 REFUSE_FRACTION = 0.8    # and refuses above this one
 
-# Data bytes of the frames this bridge puts on the bus (drivers/cia402.py).
+# Data bytes of the frames this bridge puts on the bus (drivers/master.py).
 RPDO1_BYTES = 6          # controlword u16 + target position i32
 RPDO2_BYTES = 4          # velocity offset i32
 TPDO1_BYTES = 6          # statusword u16 + position actual i32
@@ -49,13 +52,18 @@ def feedback_divisor(feedback_period_s: float, setpoint_period_s: float) -> int:
     return max(1, math.ceil(feedback_period_s / setpoint_period_s - 1e-9))
 
 
+def config_feedback_divisor(cfg) -> int:
+    """:func:`feedback_divisor` of a :class:`athena_hil.config.RobotConfig`."""
+    return feedback_divisor(cfg.drives.feedback_period_s, cfg.timing.setpoint_period_s)
+
+
 def master_heartbeat_every(heartbeat_producer_s: float, setpoint_period_s: float) -> int:
     """The master sends its heartbeat every m-th cycle: m = round(producer time / t_s), at
     least 1 (counted in cycles, not wall time, so stepped runs are deterministic)."""
     return max(1, round(heartbeat_producer_s / setpoint_period_s))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class BusLoad:
     """Worst-case bus load, with the bits per second of each traffic class."""
     bitrate: int

@@ -2,25 +2,34 @@
 
 Every accepted setpoint is the position at once (the feedback of tick k is the
 target of tick k).  The setpoint validation, the power states reported in the
-statusword and the detection rules are the real ones (``drivers.base``), so the
-loop's reactions can be tested without a bus.  Faults: ``emcy``,
-``heartbeat_stop``, ``tpdo_stop``, ``bus_silence``, ``following_error`` (the axis
-stalls), ``position_limit``; the CAN-level ones (``tpdo_delay``, ``rpdo_drop``,
-``sdo_refuse``) need the simulator.
+statusword and the detection rules are the real ones, so the loop's reactions
+can be tested without a bus.  Faults: ``emcy``, ``heartbeat_stop``,
+``tpdo_stop``, ``bus_silence``, ``following_error`` (the axis stalls),
+``position_limit``; the CAN-level ones (``tpdo_delay``, ``rpdo_drop``,
+``sdo_refuse``) and the bus ones need the simulator.
+
+This module owns :class:`IdealDrives`.  It imports :mod:`.base`,
+:mod:`.busload`, :mod:`.constants`, :mod:`.faults`, :mod:`.monitor`,
+:mod:`.states` and :mod:`.units`; no CAN.
 """
 
 from __future__ import annotations
 
 from typing import Iterable, Sequence
 
-from .base import (AxisFeedback, DriveError, DriveEvent, DriveEventKind, DriveMonitor, Drives,
-                   FaultSpec, SetpointRefused, axis_scales, feedback_divisor)
+from .base import AxisFeedback, DriveError, DriveEvent, DriveEventKind, Drives, SetpointRefused
+from .busload import config_feedback_divisor, master_heartbeat_every
+from .constants import EMCY_POSITION_LIMIT, ERROR_REGISTER_GENERIC, NMT_OPERATIONAL
+from .faults import FaultSpec, FaultSpecError
+from .monitor import DriveMonitor
+from .states import REPORTED_STATUSWORD, PowerState
+from .units import axis_scales
 
-_SW_SWITCH_ON_DISABLED = 0x0250
-_SW_READY = 0x0231
-_SW_ENABLED = 0x1237
-_SW_QUICK_STOP = 0x0217
-_SW_FAULT = 0x0218
+_SW_SWITCH_ON_DISABLED = REPORTED_STATUSWORD[PowerState.SWITCH_ON_DISABLED]
+_SW_READY = REPORTED_STATUSWORD[PowerState.READY_TO_SWITCH_ON]
+_SW_ENABLED = REPORTED_STATUSWORD[PowerState.OPERATION_ENABLED]
+_SW_QUICK_STOP = REPORTED_STATUSWORD[PowerState.QUICK_STOP_ACTIVE]
+_SW_FAULT = REPORTED_STATUSWORD[PowerState.FAULT]
 _SUPPORTED = ("emcy", "heartbeat_stop", "tpdo_stop", "bus_silence", "following_error",
               "position_limit")
 
@@ -33,16 +42,16 @@ class IdealDrives(Drives):
         self.scales = axis_scales(cfg)
         self.t_s = cfg.timing.setpoint_period_s
         self.monitor = DriveMonitor(self.scales, cfg.drives.following_error_window, self.t_s,
-                                    feedback_divisor(cfg), cfg.drives.heartbeat_producer_s)
+                                    config_feedback_divisor(cfg), cfg.drives.heartbeat_producer_s)
         self.positions = list(initial_q if initial_q is not None else
                               [(lo + hi) / 2 for lo, hi in cfg.limits.joints.position])
         self.statuswords = [_SW_SWITCH_ON_DISABLED] * len(self.scales)
-        self.heartbeat_every = max(1, round(cfg.drives.heartbeat_producer_s / self.t_s))
+        self.heartbeat_every = master_heartbeat_every(cfg.drives.heartbeat_producer_s, self.t_s)
         self.pending = list(faults)
         for f in self.pending:
             if f.kind not in _SUPPORTED:
-                raise ValueError(f"fault {f.kind} is not modelled by IdealDrives (supported: "
-                                 f"{', '.join(_SUPPORTED)}); use drivers.simulator")
+                raise FaultSpecError(f"fault {f.kind} is not modelled by IdealDrives (supported: "
+                                     f"{', '.join(_SUPPORTED)}); use the simulator (--sim)")
         self.silent_feedback = [False] * len(self.scales)
         self.silent_heartbeat = [False] * len(self.scales)
         self.stalled = [False] * len(self.scales)
@@ -68,13 +77,16 @@ class IdealDrives(Drives):
         return tuple(self.positions)
 
     def write(self, tick: int, q: Sequence[float], dq: Sequence[float] | None = None) -> None:
-        if len(q) != len(self.scales):
-            raise ValueError(f"write: expected {len(self.scales)} positions, got {len(q)}")
+        n = len(self.scales)
+        if len(q) != n or (dq is not None and len(dq) != n):
+            raise ValueError(f"write: expected {n} positions (and velocities), "
+                             f"got {len(q)}{'' if dq is None else f' and {len(dq)}'}")
         try:
-            for s, v in zip(self.scales, q):
+            for s, v in zip(self.scales, q, strict=True):
                 s.to_counts(v)
-            for s, v in zip(self.scales, dq or ()):
-                s.velocity_to_counts(v)
+            if dq is not None:
+                for s, v in zip(self.scales, dq, strict=True):
+                    s.velocity_to_counts(v)
         except SetpointRefused as exc:
             self.counters["setpoints_refused"] += 1
             self.monitor.event(DriveEventKind.LIMIT_REFUSED, self.monitor.index_of(exc.node_id),
@@ -96,9 +108,9 @@ class IdealDrives(Drives):
                 if not f.applies_to(s.node_id):
                     continue
                 if f.kind in ("emcy", "position_limit"):
-                    code = int(f.value) if f.kind == "emcy" else DriveMonitor.EMCY_POSITION_LIMIT
+                    code = f.value if f.kind == "emcy" else EMCY_POSITION_LIMIT
                     self.statuswords[i] = _SW_FAULT
-                    self.monitor.on_emcy(i, tick, code, 0x01, "injected")
+                    self.monitor.on_emcy(i, tick, code, ERROR_REGISTER_GENERIC, "injected")
                 elif f.kind == "following_error":
                     self.stalled[i] = True
                 if f.kind in ("tpdo_stop", "bus_silence"):
@@ -111,7 +123,7 @@ class IdealDrives(Drives):
             if not self.silent_feedback[i]:
                 self.monitor.on_feedback(i, tick, self.statuswords[i], self.positions[i])
             if not self.silent_heartbeat[i] and tick % self.heartbeat_every == 0:
-                self.monitor.on_heartbeat(i, tick, 5)
+                self.monitor.on_heartbeat(i, tick, NMT_OPERATIONAL)
 
     def feedback(self) -> tuple[AxisFeedback, ...]:
         return self.monitor.feedback(self._now)

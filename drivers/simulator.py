@@ -25,6 +25,12 @@ Three ways to run it:
 - in-process real time: a receive thread (:meth:`DriveSimulator.start`);
 - its own process on SocketCAN: ``athena-hil sim-drives --interface socketcan
   --channel vcan0`` (fault ticks then count SYNCs from the first one seen).
+
+This module owns the simulated drives (:class:`SimulatedAxisDrive`,
+:class:`DriveSimulator`, :func:`run_simulator`) and the fault-injecting CAN
+adapter of the master (:class:`MasterBusFaults`).  It shares with the master
+only :mod:`.base`, :mod:`.constants`, :mod:`.states`, :mod:`.units` and
+:mod:`.faults`; it never imports the master (:mod:`.simsystem` wires the two).
 """
 
 from __future__ import annotations
@@ -34,9 +40,8 @@ import math
 import struct
 import threading
 import time
-import uuid
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable, Iterator, Sequence
 
@@ -45,39 +50,39 @@ import canopen
 from canopen.nmt import NmtSlave
 from canopen.sdo import SdoAbortedError
 
-from .base import (INT32_MAX, INT32_MIN, SW_FOLLOWING_ERROR, AxisScale, DriveMonitor, FaultSpec,
-                   PowerState, axis_scales)
-from .cia402 import (CAN_ERR_BUSOFF, COB_EMCY, COB_HEARTBEAT, COB_SYNC, COB_TPDO1, EDS_PATH,
-                     MODE_CSP, CiA402Drives)
+from .constants import (ABORT_CANNOT_STORE, ABORT_CONNECTION_DISABLE_VOLTAGE,
+                        ABORT_CONNECTION_FAULT, ABORT_CONNECTION_NO_ACTION,
+                        ABORT_CONNECTION_QUICK_STOP, ABORT_NOT_MAPPABLE, ABORT_VALUE_RANGE,
+                        CAN_ERR_BUSOFF, COB_EMCY, COB_ID_MASK, COB_INVALID, COB_NMT,
+                        COB_HEARTBEAT, COB_SDO_REQUEST, COB_SYNC, COB_TPDO1, EDS_PATH,
+                        EMCY_FOLLOWING_ERROR, EMCY_HEARTBEAT, EMCY_PDO_LENGTH,
+                        EMCY_POSITION_LIMIT, ERROR_REGISTER_COMMUNICATION,
+                        ERROR_REGISTER_GENERIC, MODE_CSP, NMT_BOOT_UP, NMT_ENTER_PRE_OPERATIONAL,
+                        NMT_OPERATIONAL, NMT_RESET_COMMUNICATION, OD_ABORT_CONNECTION_OPTION,
+                        OD_CONSUMER_HEARTBEAT, OD_CONTROLWORD, OD_ERROR_CODE, OD_ERROR_REGISTER,
+                        OD_FOLLOWING_ERROR_WINDOW, OD_INTERPOLATION_PERIOD, OD_MODES_OF_OPERATION,
+                        OD_MODES_OF_OPERATION_DISPLAY, OD_POSITION_ACTUAL, OD_PRODUCER_HEARTBEAT,
+                        OD_QUICK_STOP_DECELERATION, OD_QUICK_STOP_OPTION, OD_RPDO_COMM,
+                        OD_SOFTWARE_POSITION_LIMIT, OD_STATUSWORD, OD_TARGET_POSITION,
+                        OD_TPDO_COMM, OD_VELOCITY_ACTUAL, OD_VELOCITY_OFFSET, PDO_COB_ID,
+                        PDO_MAPPING_OFFSET, PDO_TRANSMISSION_TYPE)
+from .faults import FaultSpec, FaultSpecError
+from .states import (CW_BIT_ENABLE_OPERATION, CW_BIT_ENABLE_VOLTAGE, CW_BIT_FAULT_RESET,
+                     CW_BIT_QUICK_STOP, CW_BIT_SWITCH_ON, REPORTED_STATUSWORD, SW_FOLLOWING_ERROR,
+                     SW_INTERNAL_LIMIT, PowerState)
+from .units import INT32_MAX, INT32_MIN, AxisScale, axis_scales
 
-EMCY_FOLLOWING_ERROR = DriveMonitor.EMCY_FOLLOWING_ERROR
-EMCY_POSITION_LIMIT = DriveMonitor.EMCY_POSITION_LIMIT
-EMCY_PDO_LENGTH = 0x8210            # CiA 301: PDO not processed due to length error
-EMCY_PARAMETER = 0x6320             # CiA 301: parameter error
-EMCY_HEARTBEAT = 0x8130             # CiA 301: life guard error or heartbeat error
-ERROR_REGISTER_COMMUNICATION = 0x11  # error register: generic (bit 0) + communication (bit 4)
-ABORT_CANNOT_STORE = 0x08000020
-ABORT_VALUE_RANGE = 0x06090030
-ABORT_NOT_MAPPABLE = 0x06040041
 POSITION_LIMIT_MARGIN = 0.02        # hardware limits (fault) = joint limits widened by 2 % of the range
 SYNC_LOSS_PERIODS = 3               # no SYNC for this many periods: the drive runs its cycle itself
-SW_INTERNAL_LIMIT = 1 << 11
-SW_FOLLOWS_COMMAND = 1 << 12        # CSP: drive follows the command value
-SW_REMOTE = 1 << 9
 
-_STATUSWORD = {
-    PowerState.SWITCH_ON_DISABLED: 0x0250,
-    PowerState.READY_TO_SWITCH_ON: 0x0231,
-    PowerState.SWITCHED_ON: 0x0233,
-    PowerState.OPERATION_ENABLED: 0x0237 | SW_FOLLOWS_COMMAND,
-    PowerState.QUICK_STOP_ACTIVE: 0x0217,
-    PowerState.FAULT: 0x0218,
-}
 _STRUCT_CHAR = {0x2: "b", 0x3: "h", 0x4: "i", 0x5: "B", 0x6: "H", 0x7: "I"}
-_RPDO_OBJECTS = (0x6040, 0x607A, 0x60B1)                  # what an RPDO may carry here
-_TPDO_OBJECTS = (0x6041, 0x6064, 0x606C, 0x603F, 0x6061)  # what a TPDO may carry here
-_RPDO_COMM = (0x1400, 0x1401)
-_TPDO_COMM = (0x1800, 0x1801)
+# What an RPDO / a TPDO may carry here.
+_RPDO_OBJECTS = (OD_CONTROLWORD, OD_TARGET_POSITION, OD_VELOCITY_OFFSET)
+_TPDO_OBJECTS = (OD_STATUSWORD, OD_POSITION_ACTUAL, OD_VELOCITY_ACTUAL, OD_ERROR_CODE,
+                 OD_MODES_OF_OPERATION_DISPLAY)
+_RPDO_MAPPING = tuple(c + PDO_MAPPING_OFFSET for c in OD_RPDO_COMM)
+_TPDO_MAPPING = tuple(c + PDO_MAPPING_OFFSET for c in OD_TPDO_COMM)
+_TRANSMISSION_SYNCHRONOUS = range(1, 241)   # PDO transmission types 1..240: every n-th SYNC
 #: Faults of the master's own CAN adapter (applied through :class:`MasterBusFaults`).
 MASTER_BUS_FAULTS = ("send_error", "bus_off")
 FOREIGN_EVERY_SYNCS = 50
@@ -105,7 +110,7 @@ class MasterBusFaults(can.BusABC):
 
     def apply(self, spec: FaultSpec) -> None:
         if spec.kind == "send_error":
-            self.refuse_sends += max(1, int(spec.value))
+            self.refuse_sends += spec.value
         elif spec.kind == "bus_off":
             self.bus_off = True
             self._error_frame = can.Message(arbitration_id=CAN_ERR_BUSOFF, is_error_frame=True,
@@ -220,7 +225,8 @@ class SimulatedAxisDrive:
         self.position = float(scale.sign * initial_q * scale.counts_per_unit + scale.offset_counts)
         self.velocity = 0.0
         self.state = PowerState.SWITCH_ON_DISABLED
-        self.rx = {0x6040: 0, 0x607A: round(self.position), 0x60B1: 0}  # latest RPDO values
+        self.rx = {OD_CONTROLWORD: 0, OD_TARGET_POSITION: round(self.position),
+                   OD_VELOCITY_OFFSET: 0}                  # latest RPDO values
         self.controlword = 0
         self.target = self.previous_target = self.position
         self.velocity_offset = 0.0
@@ -237,7 +243,7 @@ class SimulatedAxisDrive:
         # Supervision of the master (0x1016 consumer, 0x6007 reaction).
         self.consumer_cob: int | None = None     # 0x700 + the producer's node id; None: off
         self.consumer_time_s = 0.0
-        self.abort_option = 1
+        self.abort_option = ABORT_CONNECTION_FAULT
         self.master_seen_s: float | None = None  # monitoring starts at the first heartbeat
         self.master_lost = False
         self.connection_stop = False             # quick stop by connection loss: latched
@@ -249,34 +255,38 @@ class SimulatedAxisDrive:
 
     # ------------------------------------------------------------------ object dictionary
     def _read_live(self, index: int, subindex: int, od) -> int | None:
-        live = {0x6041: self.statusword, 0x6064: self.position_counts, 0x606C: self.velocity_counts,
-                0x603F: lambda: self.error_code, 0x6040: lambda: self.controlword,
-                0x607A: lambda: round(self.target), 0x1001: lambda: 0x01 if self.error_code else 0}
-        if index == 0x6061:
-            return self.node.sdo[0x6060].raw
+        live = {OD_STATUSWORD: self.statusword, OD_POSITION_ACTUAL: self.position_counts,
+                OD_VELOCITY_ACTUAL: self.velocity_counts, OD_ERROR_CODE: lambda: self.error_code,
+                OD_CONTROLWORD: lambda: self.controlword,
+                OD_TARGET_POSITION: lambda: round(self.target),
+                OD_ERROR_REGISTER: lambda: ERROR_REGISTER_GENERIC if self.error_code else 0}
+        if index == OD_MODES_OF_OPERATION_DISPLAY:
+            return self.node.sdo[OD_MODES_OF_OPERATION].raw
         getter = live.get(index)
         return getter() if getter else None
 
     def _check_write(self, index: int, subindex: int, od, data: bytes) -> None:
         for spec in self.refuse_sdo:
-            if spec.param is None or int(spec.param) == index:
+            if spec.param is None or spec.param == index:
                 raise SdoAbortedError(ABORT_CANNOT_STORE)
         value = od.decode_raw(data)
-        if index == 0x6060 and value != MODE_CSP:
+        if index == OD_MODES_OF_OPERATION and value != MODE_CSP:
             raise SdoAbortedError(ABORT_VALUE_RANGE)    # this drive only does CSP
-        if index in _RPDO_COMM + _TPDO_COMM and subindex == 2 and not 1 <= value <= 240:
+        if (index in OD_RPDO_COMM + OD_TPDO_COMM and subindex == PDO_TRANSMISSION_TYPE
+                and value not in _TRANSMISSION_SYNCHRONOUS):
             raise SdoAbortedError(ABORT_VALUE_RANGE)    # synchronous PDOs only
-        if index in (0x1600, 0x1601, 0x1A00, 0x1A01) and subindex >= 1 and value:
-            allowed = _RPDO_OBJECTS if index < 0x1A00 else _TPDO_OBJECTS
+        if index in _RPDO_MAPPING + _TPDO_MAPPING and subindex >= 1 and value:
+            allowed = _RPDO_OBJECTS if index in _RPDO_MAPPING else _TPDO_OBJECTS
             index_mapped, sub_mapped, bits = value >> 16, (value >> 8) & 0xFF, value & 0xFF
             if (index_mapped not in allowed or sub_mapped != 0
                     or bits != len(self.node.object_dictionary[index_mapped])):
                 raise SdoAbortedError(ABORT_NOT_MAPPABLE)
-        if index == 0x60C2 and subindex == 1 and value == 0:
+        if index == OD_INTERPOLATION_PERIOD and subindex == 1 and value == 0:
             raise SdoAbortedError(ABORT_VALUE_RANGE)
-        if index == 0x6007 and not 0 <= value <= 3:
+        if (index == OD_ABORT_CONNECTION_OPTION
+                and not ABORT_CONNECTION_NO_ACTION <= value <= ABORT_CONNECTION_QUICK_STOP):
             raise SdoAbortedError(ABORT_VALUE_RANGE)    # no manufacturer-specific codes here
-        if index == 0x1016 and subindex == 1 and value & 0xFFFF and (
+        if index == OD_CONSUMER_HEARTBEAT and subindex == 1 and value & 0xFFFF and (
                 value >> 24 or not 1 <= (value >> 16) & 0xFF <= 127):
             raise SdoAbortedError(ABORT_VALUE_RANGE)    # reserved bits set or no such node
 
@@ -285,44 +295,46 @@ class SimulatedAxisDrive:
         return (obj if subindex is None else obj[subindex]).raw
 
     def _pdo(self, comm: int) -> _Pdo | None:
-        cob = self._od(comm, 1)
-        if cob & 0x80000000:
+        cob = self._od(comm, PDO_COB_ID)
+        if cob & COB_INVALID:
             return None
-        mapping = comm + 0x200
+        mapping = comm + PDO_MAPPING_OFFSET
         objects, chars = [], "<"
         for k in range(1, self._od(mapping, 0) + 1):
             entry = self._od(mapping, k)
             var = self.node.object_dictionary[entry >> 16]
             objects.append(entry >> 16)
             chars += _STRUCT_CHAR[var.data_type]
-        return _Pdo(cob & 0x7FF, struct.Struct(chars), tuple(objects), self._od(comm, 2))
+        return _Pdo(cob & COB_ID_MASK, struct.Struct(chars), tuple(objects),
+                    self._od(comm, PDO_TRANSMISSION_TYPE))
 
     def _on_nmt_change(self, old: int, new: int) -> None:
-        if new == 0:                       # reset: boot-up, then pre-operational on its own
-            self.node.nmt.send_command(0x80)
-        if new != 5:
+        if new == NMT_BOOT_UP:             # reset: boot-up, then pre-operational on its own
+            self.node.nmt.send_command(NMT_ENTER_PRE_OPERATIONAL)
+        if new != NMT_OPERATIONAL:
             return
         # Entering OPERATIONAL: take the configuration the master wrote.
-        value, index = self._od(0x60C2, 1), self._od(0x60C2, 2)
+        value, index = self._od(OD_INTERPOLATION_PERIOD, 1), self._od(OD_INTERPOLATION_PERIOD, 2)
         self.period_s = value * 10.0 ** index
-        self.window_counts = float(self._od(0x6065))
-        self.quick_stop_option = self._od(0x605A)
-        self.quick_stop_decel = float(self._od(0x6085)) or self.a_max
-        hb_ms = self.node.nmt.heartbeat_time_ms or self._od(0x1017)
+        self.window_counts = float(self._od(OD_FOLLOWING_ERROR_WINDOW))
+        self.quick_stop_option = self._od(OD_QUICK_STOP_OPTION)
+        self.quick_stop_decel = float(self._od(OD_QUICK_STOP_DECELERATION)) or self.a_max
+        hb_ms = self.node.nmt.heartbeat_time_ms or self._od(OD_PRODUCER_HEARTBEAT)
         self.heartbeat_every = max(1, round(hb_ms / 1000 / self.period_s)) if hb_ms else 0
-        self.software_limit_counts = (float(self._od(0x607D, 1)), float(self._od(0x607D, 2)))
-        self.abort_option = self._od(0x6007)
-        consumer = self._od(0x1016, 1)
+        self.software_limit_counts = (float(self._od(OD_SOFTWARE_POSITION_LIMIT, 1)),
+                                      float(self._od(OD_SOFTWARE_POSITION_LIMIT, 2)))
+        self.abort_option = self._od(OD_ABORT_CONNECTION_OPTION)
+        consumer = self._od(OD_CONSUMER_HEARTBEAT, 1)
         self.consumer_cob = COB_HEARTBEAT + ((consumer >> 16) & 0x7F) if consumer & 0xFFFF else None
         self.consumer_time_s = (consumer & 0xFFFF) / 1000
         self.master_seen_s, self.master_lost = None, False
-        self.rpdos = {p.cob_id: p for p in map(self._pdo, _RPDO_COMM) if p}
-        self.tpdos = [p for p in map(self._pdo, _TPDO_COMM) if p]
+        self.rpdos = {p.cob_id: p for p in map(self._pdo, OD_RPDO_COMM) if p}
+        self.tpdos = [p for p in map(self._pdo, OD_TPDO_COMM) if p]
         self.sim.routes_changed()
 
     # ------------------------------------------------------------------ live values
     def statusword(self) -> int:
-        sw = _STATUSWORD.get(self.state, 0)
+        sw = REPORTED_STATUSWORD.get(self.state, 0)
         if self.following_bit:
             sw |= SW_FOLLOWING_ERROR
         if self.limit_bit or self.target_limited:
@@ -342,22 +354,24 @@ class SimulatedAxisDrive:
         if len(data) != pdo.layout.size:
             self.node.emcy.send(EMCY_PDO_LENGTH, 0x11)
             return
-        self.rx.update(zip(pdo.objects, pdo.layout.unpack(data)))
+        self.rx.update(zip(pdo.objects, pdo.layout.unpack(data), strict=True))
 
     def on_sync(self, sync_count: int) -> None:
-        operational = self.node.nmt._state == 5
+        operational = self.node.nmt._state == NMT_OPERATIONAL
         if operational:
             # Synchronous RPDOs act on SYNC: latch what arrived since the last one.
-            self._step_state(self.rx[0x6040])
-            self.previous_target, self.target = self.target, self._limited_target(self.rx[0x607A])
-            self.velocity_offset = float(self.rx[0x60B1])
+            self._step_state(self.rx[OD_CONTROLWORD])
+            self.previous_target = self.target
+            self.target = self._limited_target(self.rx[OD_TARGET_POSITION])
+            self.velocity_offset = float(self.rx[OD_VELOCITY_OFFSET])
             self._step_motor()
             self._check_limits()
             for pdo in self.tpdos:
                 if sync_count % pdo.every_n_sync == 0 and not self.tpdo_stopped:
-                    values = {0x6041: self.statusword(), 0x6064: self.position_counts(),
-                              0x606C: self.velocity_counts(), 0x603F: self.error_code,
-                              0x6061: MODE_CSP}
+                    values = {OD_STATUSWORD: self.statusword(),
+                              OD_POSITION_ACTUAL: self.position_counts(),
+                              OD_VELOCITY_ACTUAL: self.velocity_counts(),
+                              OD_ERROR_CODE: self.error_code, OD_MODES_OF_OPERATION_DISPLAY: MODE_CSP}
                     frame = pdo.layout.pack(*(values[o] for o in pdo.objects))
                     if self.tpdo_delay:
                         self._delayed.append((sync_count + self.tpdo_delay, pdo.cob_id, frame))
@@ -381,7 +395,7 @@ class SimulatedAxisDrive:
     def free_cycle(self) -> None:
         """One interpolation cycle on the drive's own clock, when the SYNC is lost: the last
         target is held (no new RPDO is latched, no TPDO is sent), the motor and the limits run."""
-        if self.node.nmt._state != 5:
+        if self.node.nmt._state != NMT_OPERATIONAL:
             return
         self.previous_target = self.target
         self.velocity_offset = 0.0
@@ -405,13 +419,14 @@ class SimulatedAxisDrive:
     def connection_lost(self) -> None:
         """The 0x6007 abort connection reaction: 0 none, 1 fault, 2 disable voltage, 3 quick stop."""
         option, S = self.abort_option, PowerState
-        if option == 1:
+        if option == ABORT_CONNECTION_FAULT:
             self.fault(EMCY_HEARTBEAT)
             return
         self.node.emcy.send(EMCY_HEARTBEAT, ERROR_REGISTER_COMMUNICATION)
-        if self.state is S.FAULT or option == 0:
+        if self.state is S.FAULT or option == ABORT_CONNECTION_NO_ACTION:
             return
-        if option == 2 or self.state in (S.READY_TO_SWITCH_ON, S.SWITCHED_ON):
+        if (option == ABORT_CONNECTION_DISABLE_VOLTAGE
+                or self.state in (S.READY_TO_SWITCH_ON, S.SWITCHED_ON)):
             self.state = S.SWITCH_ON_DISABLED        # what the disable voltage / quick stop command does there
         elif self.state in (S.OPERATION_ENABLED, S.QUICK_STOP_ACTIVE):
             self.state = S.QUICK_STOP_ACTIVE
@@ -421,7 +436,7 @@ class SimulatedAxisDrive:
 
     # ------------------------------------------------------------------ CiA 402
     def _step_state(self, cw: int) -> None:
-        rising_reset = cw & 0x80 and not self.controlword & 0x80
+        rising_reset = cw & CW_BIT_FAULT_RESET and not self.controlword & CW_BIT_FAULT_RESET
         self.controlword = cw
         s, S = self.state, PowerState
         if s is S.FAULT:
@@ -432,21 +447,21 @@ class SimulatedAxisDrive:
                 self.error_code = 0
                 self.node.emcy.reset()
             return
-        if not cw & 0x02:                                   # disable voltage
+        if not cw & CW_BIT_ENABLE_VOLTAGE:                  # disable voltage
             self.connection_stop = False
             if s is not S.SWITCH_ON_DISABLED:
                 self.state = S.SWITCH_ON_DISABLED
-        elif not cw & 0x04:                                 # quick stop
+        elif not cw & CW_BIT_QUICK_STOP:                    # quick stop
             if s is S.OPERATION_ENABLED:
                 self.state = S.QUICK_STOP_ACTIVE
             elif s in (S.READY_TO_SWITCH_ON, S.SWITCHED_ON):
                 self.state = S.SWITCH_ON_DISABLED
-        elif cw & 0x80:
+        elif cw & CW_BIT_FAULT_RESET:
             pass                                            # fault reset outside FAULT: no command
-        elif not cw & 0x01:                                 # shutdown
+        elif not cw & CW_BIT_SWITCH_ON:                     # shutdown
             if s in (S.SWITCH_ON_DISABLED, S.SWITCHED_ON, S.OPERATION_ENABLED):
                 self.state = S.READY_TO_SWITCH_ON
-        elif not cw & 0x08:                                 # switch on / disable operation
+        elif not cw & CW_BIT_ENABLE_OPERATION:              # switch on / disable operation
             if s in (S.READY_TO_SWITCH_ON, S.OPERATION_ENABLED):
                 self.state = S.SWITCHED_ON
         else:                                               # enable operation
@@ -500,18 +515,18 @@ class SimulatedAxisDrive:
             return
         self.state = PowerState.FAULT
         self.error_code = code
-        self.node.emcy.send(code, 0x01)
+        self.node.emcy.send(code, ERROR_REGISTER_GENERIC)
 
     def apply_fault(self, spec: FaultSpec) -> None:
         kind = spec.kind
         if kind == "emcy":
-            self.fault(int(spec.value))
+            self.fault(spec.value)
         elif kind == "heartbeat_stop":
             self.heartbeat_stopped = True
         elif kind == "tpdo_stop":
             self.tpdo_stopped = True
         elif kind == "tpdo_delay":
-            self.tpdo_delay = max(1, int(spec.value))
+            self.tpdo_delay = spec.value
         elif kind == "rpdo_drop":
             self.rpdo_dropped = True
         elif kind == "following_error":
@@ -550,7 +565,7 @@ class DriveSimulator:
         for d in self.drives:
             self.network[d.node_id] = d.node
         self._by_node = {d.node_id: d for d in self.drives}
-        self._canopen_ids = {0x000} | {0x600 + d.node_id for d in self.drives}
+        self._canopen_ids = {COB_NMT} | {COB_SDO_REQUEST + d.node_id for d in self.drives}
         self._rpdo_routes: dict[int, tuple[SimulatedAxisDrive, _Pdo]] = {}
         self.pending_faults: list[FaultSpec] = []
         self.applied_faults: list[tuple[int, FaultSpec]] = []    # (tick, spec)
@@ -573,18 +588,16 @@ class DriveSimulator:
         """Schedule a fault (applied at the first SYNC whose tick is >= spec.at_tick;
         ``sdo_refuse`` applies at once, to configuration writes)."""
         if spec.node_id is not None and spec.node_id not in self._by_node:
-            raise ValueError(f"fault {spec.kind}: node {spec.node_id} is not a simulated drive "
-                             f"(nodes: {sorted(self._by_node)})")
+            raise FaultSpecError(f"fault {spec.kind}: node {spec.node_id} is not a simulated "
+                                 f"drive (nodes: {sorted(self._by_node)})")
         if spec.kind in MASTER_BUS_FAULTS and self.master_bus is None:
-            raise ValueError(f"fault {spec.kind} acts on the master's CAN adapter: only with the "
-                             "in-process simulator of athena-hil run --sim")
+            raise FaultSpecError(f"fault {spec.kind} acts on the master's CAN adapter: only with "
+                                 "the in-process simulator of athena-hil run --sim")
         master = self.cfg.drives.master_node_id
-        if spec.kind == "foreign_frames" and not (
-                1 <= int(spec.value) <= 127 and int(spec.value) not in self._by_node
-                and int(spec.value) != master):
-            raise ValueError(f"fault foreign_frames: node {spec.value!r}, expected a node id in "
-                             f"1..127 that is neither a drive (drives: {sorted(self._by_node)}) "
-                             f"nor the master ({master})")
+        if spec.kind == "foreign_frames" and spec.value in (*self._by_node, master):
+            raise FaultSpecError(f"fault foreign_frames: node {spec.value!r}, expected a node id "
+                                 f"in 1..127 that is neither a drive (drives: "
+                                 f"{sorted(self._by_node)}) nor the master ({master})")
         if spec.kind == "sdo_refuse":
             for d in self.drives:
                 if spec.applies_to(d.node_id):
@@ -596,8 +609,8 @@ class DriveSimulator:
         """Power on: every node sends its boot-up message and enters PRE-OPERATIONAL."""
         with self._lock:
             for d in self.drives:
-                d.node.nmt.send_command(0x82)      # reset communication -> boot-up message
-                d.node.nmt.send_command(0x80)      # -> PRE-OPERATIONAL
+                d.node.nmt.send_command(NMT_RESET_COMMUNICATION)    # -> boot-up message
+                d.node.nmt.send_command(NMT_ENTER_PRE_OPERATIONAL)
 
     def routes_changed(self) -> None:
         self._rpdo_routes = {cob: (d, p) for d in self.drives for cob, p in d.rpdos.items()}
@@ -644,7 +657,7 @@ class DriveSimulator:
                 elif spec.kind in MASTER_BUS_FAULTS:
                     self.master_bus.apply(spec)
                 elif spec.kind == "foreign_frames":
-                    self.foreign_node, self._foreign_from = int(spec.value), self.sync_count
+                    self.foreign_node, self._foreign_from = spec.value, self.sync_count
                 else:
                     for d in self.drives:
                         if spec.applies_to(d.node_id):
@@ -657,7 +670,7 @@ class DriveSimulator:
             n = self.foreign_node     # its TPDO1, an EMCY and an SDO request to it
             self.send(COB_TPDO1 + n, b"\x37\x02\x00\x00\x00\x00")
             self.send(COB_EMCY + n, b"\x10" * 8)
-            self.send(0x600 + n, b"\x40\x41\x60\x00\x00\x00\x00\x00")
+            self.send(COB_SDO_REQUEST + n, b"\x40\x41\x60\x00\x00\x00\x00\x00")
 
     def service(self, tick: int) -> None:
         """Stepped mode: one period passes; process every frame received so far, SYNCs
@@ -732,171 +745,6 @@ class DriveSimulator:
     def serve_forever(self, stop: threading.Event) -> None:
         """Process frames on this thread until ``stop`` is set (``athena-hil sim-drives``)."""
         self._serve(stop)
-
-
-class CanLogger:
-    """Every frame on a virtual channel to a python-can log file (writer chosen by suffix:
-    .log candump, .asc, .blf), written by the simulator's bus (:class:`LoggedBus`): the
-    simulator receives every frame on the channel but its own and logs those it sends, so
-    the log needs no receiver of its own.  (python-can's virtual bus deep-copies each frame
-    for each receiver, ~9 us a copy, paid by the sender: a logging receiver made every
-    master send twice as dear.)"""
-
-    def __init__(self, channel: str, path: Path):
-        self.path = Path(path)
-        self.channel = channel
-        self.writer = can.Logger(str(self.path))
-        self.frames = 0
-        self.frames_lost = 0
-        self.error: str | None = None      # the first write failure (e.g. disk full), or None
-        self._lock = threading.Lock()
-
-    def write(self, msg: can.Message) -> None:
-        """Log one frame (thread-safe)."""
-        with self._lock:
-            # A failed write (a full disk) loses the log, never the bus: counted and reported.
-            if self.error is None:
-                try:
-                    self.writer.on_message_received(msg)
-                    self.frames += 1
-                    return
-                except OSError as exc:
-                    self.error = f"writing {self.path}: {exc.strerror or exc}"
-            self.frames_lost += 1
-
-    def close(self) -> None:
-        """Close the file (the simulator's bus has written everything by now)."""
-        with self._lock:
-            try:
-                self.writer.stop()
-            except OSError as exc:
-                self.error = self.error or f"closing {self.path}: {exc.strerror or exc}"
-
-
-class LoggedBus(can.BusABC):
-    """The simulator's virtual bus, writing every frame it receives or sends to a :class:`CanLogger`."""
-
-    def __init__(self, inner: can.BusABC, log: CanLogger):
-        super().__init__(channel=getattr(inner, "channel_info", "virtual"))
-        self.inner = inner
-        self.log = log
-        self.channel_info = getattr(inner, "channel_info", "virtual")
-
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        # The virtual bus stamps only the receivers' copies (at the start of send): alike here.
-        stamp = time.time()
-        self.inner.send(msg, timeout)
-        msg.timestamp = stamp
-        msg.channel = self.log.channel
-        self.log.write(msg)
-
-    def _recv_internal(self, timeout: float | None):
-        msg = self.inner.recv(timeout)
-        if msg is not None:
-            self.log.write(msg)
-        return msg, False
-
-    def drain(self) -> None:
-        """Log the frames still queued (sent after the simulator stopped serving)."""
-        while (msg := self.inner.recv(0)) is not None:
-            self.log.write(msg)
-
-    def shutdown(self) -> None:
-        super().shutdown()
-        self.inner.shutdown()
-
-
-@dataclass
-class SimulatorHandle:
-    """What :func:`start_simulated_system` started; :meth:`close` tears it all down."""
-    simulator: DriveSimulator
-    drives: CiA402Drives
-    channel: str
-    log: CanLogger | None
-    stepped: bool
-    _buses: list = field(default_factory=list)
-    _closed: bool = False
-
-    @property
-    def log_path(self) -> Path | None:
-        return self.log.path if self.log else None
-
-    def open_bus(self) -> can.BusABC:
-        """Another virtual bus on the same channel (e.g. to inject foreign frames)."""
-        bus = can.Bus(interface="virtual", channel=self.channel)
-        self._buses.append(bus)
-        return bus
-
-    @contextlib.contextmanager
-    def sdo_client(self) -> Iterator[Callable[[int], canopen.RemoteNode]]:
-        """A CANopen client of its own on the channel while the simulator serves SDO in the
-        background (to read objects back independently of the master); yields
-        ``node(node_id) -> canopen.RemoteNode`` with the simulated drive's EDS."""
-        net = canopen.Network(self.open_bus())
-        notifier = can.Notifier(net.bus, net.listeners, timeout=0.01)
-        try:
-            with self.simulator.serve_in_background():
-                yield lambda node_id: net.add_node(node_id, str(EDS_PATH))
-        finally:
-            notifier.stop(1.0)
-
-    def inject(self, spec: FaultSpec) -> None:
-        self.simulator.inject(spec)
-
-    def close(self) -> None:
-        """Close the master (drives disabled), stop the simulator, flush the log."""
-        if self._closed:
-            return
-        self._closed = True
-        try:
-            self.drives.close()
-        finally:
-            self.simulator.stop()
-            if isinstance(self.simulator.bus, LoggedBus):
-                self.simulator.bus.drain()
-            for bus in self._buses + [self.drives.bus, self.simulator.bus]:
-                bus.shutdown()
-            if self.log is not None:
-                self.log.close()
-
-    def __enter__(self) -> "SimulatorHandle":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-
-def start_simulated_system(cfg, initial_q: Sequence[float] | None = None,
-                           faults: Iterable[FaultSpec] = (), log_path: Path | None = None,
-                           stepped: bool = True, channel: str | None = None
-                           ) -> tuple[CiA402Drives, SimulatorHandle]:
-    """The simulated drives and the CiA 402 master on one fresh virtual CAN channel.
-
-    Returns ``(drives, handle)``: ``drives`` is the :class:`CiA402Drives` the loop uses
-    (not yet configured); ``handle.close()`` tears everything down.  ``stepped=True``:
-    the simulator answers each SYNC inside ``drives.write`` (deterministic, as fast as
-    the CPU allows); ``stepped=False``: it runs in a receive thread (real time).
-    ``log_path`` (.log/.asc/.blf) records every frame on the bus, SDO/NMT/heartbeat included.
-    ``initial_q`` (axis units) is where the drives stand; default the middle of the joint limits.
-    """
-    channel = channel or f"athena-sim-{uuid.uuid4().hex[:12]}"
-    log = CanLogger(channel, log_path) if log_path is not None else None
-    sim_bus = can.Bus(interface="virtual", channel=channel)
-    if log is not None:
-        sim_bus = LoggedBus(sim_bus, log)       # sees every frame but its own, logs those too
-    master_bus = can.Bus(interface="virtual", channel=channel)
-    faults = list(faults)
-    adapter = None
-    if any(f.kind in MASTER_BUS_FAULTS for f in faults):
-        master_bus = adapter = MasterBusFaults(master_bus)
-    sim = DriveSimulator(cfg, sim_bus, faults=faults, initial_q=initial_q, master_bus=adapter)
-    drives = CiA402Drives(cfg, master_bus, peer=sim if stepped else None)
-    if not stepped:
-        sim.tick_source = lambda: drives.sync_tick
-    sim.boot()
-    if not stepped:
-        sim.start()
-    return drives, SimulatorHandle(sim, drives, channel, log, stepped)
 
 
 def run_simulator(cfg, *, interface: str, channel: str, bitrate: int | None = None,

@@ -8,9 +8,12 @@ import can
 import pytest
 
 from athena_hil.config import load_config
-from athena_hil.drivers.base import DriveEventKind, FaultSpec, PowerState, power_state
-from athena_hil.drivers.cia402 import CiA402Drives
-from athena_hil.drivers.simulator import DriveSimulator, start_simulated_system
+from athena_hil.drivers.base import DriveEventKind
+from athena_hil.drivers.faults import FaultSpec
+from athena_hil.drivers.master import CiA402Drives
+from athena_hil.drivers.simsystem import start_simulated_system
+from athena_hil.drivers.simulator import DriveSimulator
+from athena_hil.drivers.states import PowerState, power_state
 
 CFG = load_config()
 Q0 = (50.0, -200.0, 0.9, 0.0)
@@ -81,6 +84,17 @@ def test_socketcan_vcan0_master_and_simulator():
         sim_bus.shutdown()
 
 
+def _await_boot_up(bus, node_ids, timeout_s=10.0):
+    """Wait for the boot-up message (0x700 + node, 0x00) of every node: the simulator in the
+    other thread is then on the bus, so the master's first SDO request is not sent into the void."""
+    waiting, deadline = set(node_ids), time.monotonic() + timeout_s
+    while waiting and time.monotonic() < deadline:
+        msg = bus.recv(0.05)
+        if msg is not None and msg.arbitration_id - 0x700 in waiting and bytes(msg.data) == b"\x00":
+            waiting.discard(msg.arbitration_id - 0x700)
+    assert not waiting, f"no boot-up from nodes {sorted(waiting)} within {timeout_s} s"
+
+
 def test_sim_drives_command_serves_a_master(capsys):
     from athena_hil.cli.main import main
 
@@ -93,7 +107,7 @@ def test_sim_drives_command_serves_a_master(capsys):
     thread.start()
     drives = CiA402Drives(CFG, master_bus, own_bus=True)
     try:
-        time.sleep(0.1)
+        _await_boot_up(master_bus, [a.node_id for a in CFG.drives.axes])
         drives.configure()
         assert drives.enable(0) == pytest.approx(Q0, abs=1e-5)
         events = _paced_run(drives, 40)

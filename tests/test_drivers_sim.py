@@ -12,9 +12,10 @@ import canopen
 import pytest
 
 from athena_hil.config import load_config
-from athena_hil.drivers.base import (DriveError, DriveEventKind, FaultSpec, PowerState, SetpointRefused,
-                          power_state)
-from athena_hil.drivers.simulator import start_simulated_system
+from athena_hil.drivers.base import DriveError, DriveEventKind, SetpointRefused
+from athena_hil.drivers.faults import FaultSpec
+from athena_hil.drivers.simsystem import start_simulated_system
+from athena_hil.drivers.states import PowerState, power_state
 
 CFG = load_config()                       # 100 Hz, feedback every SYNC, heartbeat 0.1 s
 Q0 = (50.0, -200.0, 0.9, 0.0)

@@ -17,9 +17,11 @@ import can
 import pytest
 
 from athena_hil.config import ConfigError, DEFAULT_CONFIG_PATH, load_config, load_yaml_file, parse_config
-from athena_hil.drivers.base import DriveEventKind, PowerState, power_state
-from athena_hil.drivers.cia402 import CiA402Drives
-from athena_hil.drivers.simulator import DriveSimulator, start_simulated_system
+from athena_hil.drivers.base import DriveEventKind
+from athena_hil.drivers.master import CiA402Drives
+from athena_hil.drivers.simsystem import start_simulated_system
+from athena_hil.drivers.simulator import DriveSimulator
+from athena_hil.drivers.states import PowerState, power_state
 
 CFG = load_config()
 T_S = CFG.timing.setpoint_period_s

@@ -8,11 +8,17 @@ import pytest
 from hypothesis import given, strategies as st
 
 from athena_hil.config import ConfigError, load_config
-from athena_hil.drivers.base import (INT32_MAX, INT32_MIN, AxisScale, DriveError, DriveEventKind, FaultSpec,
-                          PowerState, SetpointRefused, format_fault, parse_fault, power_state)
+from athena_hil.drivers.base import DriveError, DriveEventKind, SetpointRefused
 from athena_hil.drivers.busload import bus_load, config_bus_load, feedback_divisor, frame_bits_worst_case
-from athena_hil.drivers.cia402 import interpolation_period_encoding
+from athena_hil.drivers.configuration import interpolation_period_encoding
+from athena_hil.drivers.configuration import sdo_configuration
+from athena_hil.drivers.constants import STARTUP_OBJECTS
+from athena_hil.drivers.faults import (BUS_FAULT_KINDS, FAULT_KINDS, FaultSpec, FaultSpecError,
+                                       fault_time_warning, format_fault, parse_fault,
+                                       parse_fault_for_config)
 from athena_hil.drivers.ideal import IdealDrives
+from athena_hil.drivers.states import PowerState, power_state
+from athena_hil.drivers.units import INT32_MAX, INT32_MIN, AxisScale
 
 CFG = load_config()
 WIDE = (-math.inf, math.inf)
@@ -59,8 +65,7 @@ class _Float(float):
 
 @pytest.mark.parametrize("value", [np.float64(12.5), _Float(12.5), 12.5, 12])
 def test_numbers_other_than_plain_floats_convert_like_floats(value):
-    # The conversion tests type(q) is float first; ints, numpy floats and float subclasses
-    # must still be accepted (bool is refused above).
+    # Ints, numpy floats and float subclasses are numbers like plain floats (bool is refused above).
     s = AxisScale("q1", 1, 1000.0, -1, 5, (0.0, 100.0))
     expected = -12495 if value == 12.5 else -11995      # round(-1 * q * 1000) + 5
     assert s.to_counts(value) == expected
@@ -151,30 +156,168 @@ def test_interpolation_period_unencodable():
 
 
 # --------------------------------------------------------------------------- faults
+NODES = [1, 2, 3, 4]
+MASTER = 0x7E
+
+
 def test_parse_fault_forms():
     assert parse_fault("emcy@1.5:3", 0.01) == FaultSpec("emcy", 150, 3, None)
     assert parse_fault("emcy@1.5:3=0x5441", 0.01).value == 0x5441
     assert parse_fault("emcy@0.2", 0.01).value == 0x2310            # default code
     assert parse_fault("tpdo_delay@2:1=8", 0.001) == FaultSpec("tpdo_delay", 2000, 1, 8)
     assert parse_fault("bus_silence@1", 0.01) == FaultSpec("bus_silence", 100)
-    spec = FaultSpec("emcy", 150, 3, 0x5441)
-    assert parse_fault(format_fault(spec, 0.01), 0.01) == spec
+    assert parse_fault(" sdo_refuse @ 0 : 3 = 0x6065 ", 0.01, NODES) == FaultSpec("sdo_refuse", 0, 3, 0x6065)
+    assert parse_fault("send_error@0.5=3", 0.01).value == 3
+    assert parse_fault("foreign_frames@0.5", 0.01, NODES, master_node_id=MASTER).value == 0x7F
+
+
+@pytest.mark.parametrize("spec", [
+    FaultSpec("emcy", 150, 3, 0x5441), FaultSpec("emcy", 0, None, 0x8A12),
+    FaultSpec("tpdo_delay", 7, 1, 8), FaultSpec("sdo_refuse", 0, 3, 0x6065),
+    FaultSpec("send_error", 12, None, 4), FaultSpec("foreign_frames", 3, None, 0x70),
+    FaultSpec("bus_off", 9), FaultSpec("heartbeat_stop", 1, 2),
+])
+def test_format_fault_round_trips(spec):
+    assert parse_fault(format_fault(spec, 0.01), 0.01, NODES, master_node_id=MASTER) == spec
 
 
 @pytest.mark.parametrize("text,match", [
     ("bogus@1", "unknown kind 'bogus'"),
     ("emcy", "expected KIND@TIME"),
-    ("emcy@soon", "not a number of seconds"),
-    ("emcy@-1", ">= 0"),
-    ("emcy@0.015", "not a multiple of t_s"),
-    ("emcy@1:9", "node 9 is not a configured drive"),
-    ("emcy@1:x", "not an integer"),
-    ("bus_silence@1:2", "takes no node"),
-    ("emcy@1:2=loud", "not a number"),
+    ("emcy@soon", "time 'soon' is not a number of seconds"),
+    ("emcy@-1", "expected a finite time >= 0 s"),
+    ("emcy@-0.5:1", "expected a finite time >= 0 s"),
+    ("emcy@nan:1", "expected a finite time >= 0 s"),
+    ("emcy@inf:1", "expected a finite time >= 0 s"),
+    ("emcy@0.015", "not a multiple of t_s = 0.01 s"),
+    # The node must be a configured drive, and the message names the configured ones.
+    ("emcy@1.0:9", r"node 9 is not a configured drive \(nodes: \[1, 2, 3, 4\]\)"),
+    ("emcy@1:x", "node 'x' is not an integer"),
+    ("emcy@1:", "no node after ':'"),
+    ("bus_silence@1:2", "bus_silence acts on the whole bus; it takes no node"),
+    # Every parameter has a type and a range; the message says which.
+    ("emcy@1:2=loud", "parameter 'loud' is not a whole number"),
+    ("emcy@1:2=", "no parameter after '='"),
+    ("tpdo_delay@1.0:1=0.05", "parameter '0.05' is not a whole number"),
+    ("tpdo_delay@1.0:1=2.5", "parameter '2.5' is not a whole number"),
+    ("tpdo_delay@1.0:1=-3", r"parameter -3 is out of range; expected the TPDO delay in SYNCs, "
+                            r"a whole number in 1\.\.10000 \(default 5\)"),
+    ("tpdo_delay@1.0:1=0", "parameter 0 is out of range"),
+    ("emcy@1:2=0x0010", r"parameter 0x0010 is out of range; expected the CiA 301 EMCY error code, "
+                        r"a whole number in 0x1000\.\.0xFFFF \(default 0x2310\)"),
+    ("emcy@1:2=0x10000", "parameter 0x10000 is out of range"),
+    ("sdo_refuse@0:3=0x2000", "parameter 0x2000 is out of range; expected the object index of the "
+                              "start-up configuration"),
+    ("sdo_refuse@0:3=0x1000", "parameter 0x1000 is out of range"),       # read, never written
+    ("send_error@1=0", "parameter 0 is out of range; expected the number of frames refused"),
+    ("foreign_frames@1=200", "parameter 200 is out of range; expected the foreign node id"),
+    ("foreign_frames@1=3", r"foreign node 3 is a configured drive \(nodes: \[1, 2, 3, 4\]\)"),
+    ("foreign_frames@1=0x7E", "foreign node 126 is the master's node id"),
+    # A kind that takes no parameter refuses one.
+    ("heartbeat_stop@1:2=5", "heartbeat_stop takes no parameter"),
+    ("bus_off@1=1", "bus_off takes no parameter"),
+    ("position_limit@1:1=0x8612", "position_limit takes no parameter"),
 ])
-def test_parse_fault_errors(text, match):
-    with pytest.raises(ValueError, match=match):
-        parse_fault(text, 0.01, node_ids=[1, 2, 3, 4])
+def test_parse_fault_errors_are_specific_and_one_line(text, match):
+    with pytest.raises(FaultSpecError, match=match) as err:
+        parse_fault(text, 0.01, node_ids=NODES, master_node_id=MASTER)
+    message = str(err.value)
+    assert "\n" not in message
+    assert message.startswith(f"fault {text!r}: ")
+
+
+def test_fault_spec_error_is_a_value_error():
+    assert issubclass(FaultSpecError, ValueError)
+
+
+@pytest.mark.parametrize("kind,node,param,match", [
+    ("tpdo_delay", 1, 2.5, "parameter 2.5 is not a whole number"),
+    ("tpdo_delay", 1, True, "parameter True is not a whole number"),
+    ("tpdo_delay", 1, 0, "parameter 0 is out of range"),
+    ("emcy", 1, "0x5441", "parameter '0x5441' is not a whole number"),
+    ("rpdo_drop", 1, 3, "rpdo_drop takes no parameter"),
+    ("emcy", 0, None, "node 0, expected a node id in 1..127"),
+    ("send_error", 1, None, "send_error acts on the whole bus"),
+])
+def test_fault_spec_validates_fields_made_in_code(kind, node, param, match):
+    with pytest.raises(FaultSpecError, match=f"fault {kind}: {match}"):
+        FaultSpec(kind, 5, node, param)
+
+
+def test_every_kind_documents_its_parameter_and_its_default_is_valid():
+    for name, kind in FAULT_KINDS.items():
+        assert kind.name == name
+        text = kind.describe()
+        if kind.parameter is None:
+            assert text.endswith("; no parameter")
+            continue
+        p = kind.parameter
+        assert f"{p.show(p.minimum)}..{p.show(p.maximum)}" in text and p.meaning in text
+        assert p.unit in text
+        if p.default is not None:
+            assert p.problem(p.default) is None
+            assert FaultSpec(name, 0).value == p.default
+    assert set(BUS_FAULT_KINDS) == {"bus_silence", "send_error", "bus_off", "foreign_frames"}
+
+
+def test_sdo_refuse_objects_are_those_the_configuration_writes():
+    everything_on = dataclasses.replace(CFG, drives=dataclasses.replace(
+        CFG.drives, velocity_feedforward=True, velocity_feedback=True))
+    written = {w.index for i in range(4) for w in sdo_configuration(everything_on, i)}
+    assert written == STARTUP_OBJECTS
+    assert {w.index for w in sdo_configuration(CFG, 0)} <= STARTUP_OBJECTS
+
+
+def test_parse_fault_for_config_knows_the_nodes_the_master_and_the_period():
+    assert parse_fault_for_config("emcy@0.5:4", CFG) == FaultSpec("emcy", 50, 4)
+    with pytest.raises(FaultSpecError, match=r"node 9 is not a configured drive \(nodes: \[1, 2, 3, 4\]\)"):
+        parse_fault_for_config("emcy@1.0:9", CFG)
+    with pytest.raises(FaultSpecError, match="foreign node 126 is the master's node id"):
+        parse_fault_for_config(f"foreign_frames@1={CFG.drives.master_node_id}", CFG)
+    with pytest.raises(FaultSpecError, match="not a multiple of t_s = 0.001 s"):
+        parse_fault_for_config("emcy@0.0005:1", CFG.with_rate(1000.0))
+
+
+def test_fault_time_warning_after_the_end_of_the_run():
+    t_s = 0.01
+    before, at_end, after = (parse_fault(t, t_s) for t in ("emcy@2.99:1", "emcy@3:1", "emcy@5:1"))
+    assert fault_time_warning(before, 300, t_s) is None
+    assert fault_time_warning(after, None, t_s) is None             # no end: nothing to warn about
+    for spec in (at_end, after):
+        warning = fault_time_warning(spec, 300, t_s)
+        assert warning is not None and "\n" not in warning
+        assert f"at {spec.at_tick * t_s:g} s (tick {spec.at_tick})" in warning
+        assert "end of the run at 3 s (tick 300)" in warning
+    # sdo_refuse acts on the configuration, before the run, whatever its time.
+    assert fault_time_warning(parse_fault("sdo_refuse@9:3", t_s), 300, t_s) is None
+
+
+def test_ideal_drives_refuse_a_fault_they_do_not_model():
+    with pytest.raises(FaultSpecError, match="fault tpdo_delay is not modelled by IdealDrives"):
+        IdealDrives(CFG, faults=[FaultSpec("tpdo_delay", 5, 1, 3)])
+
+
+# --------------------------------------------------------------------------- module boundaries
+def _package_imports(module: str) -> set[str]:
+    """The modules of athena_hil.drivers that ``module`` imports (relative imports)."""
+    import ast
+    import importlib.resources
+    source = (importlib.resources.files("athena_hil.drivers") / f"{module}.py").read_text()
+    return {node.module for node in ast.walk(ast.parse(source))
+            if isinstance(node, ast.ImportFrom) and node.level == 1 and node.module}
+
+
+@pytest.mark.parametrize("module,allowed", [
+    ("base", set()), ("constants", set()), ("states", set()), ("busload", set()),
+    ("units", {"base"}), ("faults", {"constants"}),
+    ("monitor", {"base", "constants", "states", "units"}),
+    ("configuration", {"base", "busload", "constants", "units"}),
+    # The simulator shares only these with the master, never the master itself.
+    ("simulator", {"base", "constants", "states", "units", "faults"}),
+    ("ideal", {"base", "busload", "constants", "faults", "monitor", "states", "units"}),
+])
+def test_each_module_imports_only_what_its_docstring_allows(module, allowed):
+    assert _package_imports(module) <= allowed
 
 
 # --------------------------------------------------------------------------- ideal drives

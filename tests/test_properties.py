@@ -34,7 +34,7 @@ from hypothesis import strategies as st
 from athena_hil.config import load_config
 from athena_hil.core.kinematics import Kinematics
 from athena_hil.core.watchdog import Watchdog
-from athena_hil.drivers.base import axis_scales
+from athena_hil.drivers.units import axis_scales
 from tests.e2e_helpers import rows, run_sim, summary, write_scenario
 
 CFG = load_config()

@@ -224,7 +224,7 @@ def _rpdo1(m: can.Message) -> tuple[int, int]:
 
 def measure_quick_stop(ctx: Context, log_path: Path) -> MeasuredStop | None:
     """None if no quick stop reached the bus (no RPDO1 with controlword 0x02)."""
-    from athena_hil.drivers.base import axis_scales
+    from athena_hil.drivers.units import axis_scales
 
     scales = axis_scales(ctx.cfg)
     nodes = [s.node_id for s in scales]
@@ -316,7 +316,7 @@ def _started(run: RunRecord, fails: list[str]) -> bool:
 
 def _check_nothing_after(ctx: Context, run: RunRecord, qs_row: int, fails: list[str]) -> None:
     """Bus-off: the last RPDO1 of each node on the bus enables operation at the held setpoint."""
-    from athena_hil.drivers.base import axis_scales
+    from athena_hil.drivers.units import axis_scales
 
     held = [float(run.traj[qs_row][c]) for c in Q_COLUMNS]
     last = {}
@@ -484,7 +484,7 @@ def _drive_fault_case(spec: str, kind: str, expected: str, event: str, bound: Ca
 
 
 def _stale_bound(ctx: Context) -> float:
-    from athena_hil.drivers.base import feedback_divisor
+    from athena_hil.drivers.busload import config_feedback_divisor as feedback_divisor
     return (3 * feedback_divisor(ctx.cfg) + 2) * ctx.t_s
 
 
