@@ -156,8 +156,32 @@ def test_stepped_run_uses_compute_done_and_does_not_measure_the_bus(tmp_path, ro
                   [(rows[i]["compute_done_ns"] - rows[i]["input_change_ns"]) / 1e6
                    for i in (5, 15, 20)])
     assert "compute_done_ns" in report["input_delay_source"]
-    assert report["sync_jitter_us"]["count"] == 0 and report["sync_jitter_us"]["p99"] is None
-    assert "not measured" in report["sources"]["sync_jitter_us"]
+    # no wall clock: what needs it is not measured (null), never 0
+    for name in ("wake_latency_us", "period_jitter_us", "compute_us", "sync_jitter_us"):
+        assert report[name] is None, name
+        assert report["sources"][name].startswith("not measured (stepped clock)"), name
+    assert report["note2_estimate_ms"] is None
+    assert "not measured (stepped clock)" in report["note2_estimate_method"]
+    assert report["period_pairs_excluded"] == 1 and report["skipped_deadlines"] == 1
+
+
+def test_a_real_stepped_run_says_what_it_could_not_measure(tmp_path, capsys):
+    run = tmp_path / "fast"
+    assert cli.main(["run", "--sim", "--fast", "--duration", "1", "--out", str(run)]) == 0
+    capsys.readouterr()
+    assert cli.main(["stats", str(run)]) == 0
+    table = capsys.readouterr().out
+    for name in ("wake_latency_us", "period_jitter_us", "compute_us", "sync_jitter_us"):
+        line = next(x for x in table.splitlines() if x.startswith(name))
+        assert line.endswith("not measured (stepped clock)") and "0.000" not in line, line
+    assert next(x for x in table.splitlines() if x.startswith("input_delay_ms")).split()[2] != "-"
+    assert "Note 2 estimate not measured (stepped clock)" in table
+    assert cli.main(["stats", "--json", str(run)]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["compute_us"] is None and report["input_delay_ms"]["count"] >= 1
+    pytest.importorskip("matplotlib")
+    assert cli.main(["stats", str(run), "--plot", str(tmp_path / "h.png")]) == 0
+    assert (tmp_path / "h.png").read_bytes()[:4] == b"\x89PNG"
 
 
 def test_nearest_rank_percentiles_of_a_known_population():
@@ -279,6 +303,17 @@ def test_tool_script_prints_the_same_json(rt_run):
                            "--json"], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout) == analyse_run(rt_run).as_dict()
+
+
+@pytest.mark.parametrize("argv", [[str(REPO / "tools" / "timing_stats.py")], ["-m", "athena_hil", "stats"]])
+def test_a_reader_that_goes_away_is_no_broken_pipe_error(rt_run, argv):
+    """`tools/timing_stats.py RUN --json | head`: the pipe is closed before the output is
+    written; no BrokenPipeError, and the exit status is the command's (0)."""
+    proc = subprocess.Popen([sys.executable, *argv, str(rt_run), "--json"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0 and b"BrokenPipeError" not in err, err.decode()
 
 
 def test_plot_writes_a_png(rt_run, tmp_path, capsys):

@@ -23,7 +23,11 @@ mean, median, p99, p999 and max (a cyclictest-like table, or JSON):
 
 Beside them: ``cycles``, ``overruns``, ``skipped_deadlines``,
 ``nominal_period_us`` and ``note2_estimate_ms`` = T_S + t_s + median compute,
-the seed's Note 2 estimate of d_I, next to the measured delay.
+the paper's Note 2 estimate of d_I, next to the measured delay.
+
+A stepped run (``--fast``) has no wall clock: its wake latency, period jitter,
+compute time and SYNC jitter (and so the Note 2 estimate) are **not measured**:
+``null`` in the JSON, "not measured (stepped clock)" in the table, never 0.
 
 Percentiles are nearest-rank (the smallest sample with at least p % of the
 samples at or below it), so every reported figure is a measured sample; with
@@ -44,6 +48,7 @@ import bisect
 import io
 import json
 import math
+import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -73,6 +78,9 @@ RECORDS = {
     "input_delay_ms": ("ms", 1e6, "input delay"),
 }
 STAT_KEYS = ("min", "mean", "median", "p99", "p999", "max")
+NOT_MEASURED_STEPPED = "not measured (stepped clock)"
+#: The records a stepped run cannot measure: they need the wall clock.
+WALL_CLOCK_RECORDS = ("wake_latency_us", "period_jitter_us", "compute_us", "sync_jitter_us")
 
 
 class StatsError(Exception):
@@ -113,12 +121,18 @@ def summarise(samples_ns: Sequence[int], ns_per_unit: float) -> dict:
     }
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class Record:
-    """One measured quantity: its samples in integer ns and how they were obtained."""
+    """One quantity: its samples in integer ns and how they were obtained; ``measured``
+    False when the run could not measure it (no samples, ``stats()`` None)."""
     name: str
     samples_ns: tuple[int, ...]
     source: str
+    measured: bool = True
+
+    @classmethod
+    def not_measured(cls, name: str, why: str) -> "Record":
+        return cls(name, (), f"{NOT_MEASURED_STEPPED}: {why}", measured=False)
 
     @property
     def unit(self) -> str:
@@ -130,8 +144,9 @@ class Record:
         scale = RECORDS[self.name][1]
         return [v / scale for v in self.samples_ns]
 
-    def stats(self) -> dict:
-        return summarise(self.samples_ns, RECORDS[self.name][1])
+    def stats(self) -> dict | None:
+        """count, min, ... max in the record's unit; None when not measured."""
+        return summarise(self.samples_ns, RECORDS[self.name][1]) if self.measured else None
 
 
 @dataclass(frozen=True)
@@ -375,87 +390,124 @@ def analyse_run(run_dir: Path) -> TimingReport:
         raise RunRecordError(f"{run_dir}: not a run directory (not found or not a directory)")
     summary = load_summary(run_dir / SUMMARY_FILE)
     period_ns = round(summary["setpoint_period_s"] * 1e9)
-    timing_path = run_dir / TIMING_FILE
-    t = load_timing(timing_path, period_ns)
-    n = len(t.tick)
-    warnings = []
-    if not summary["ended"]:
-        warnings.append(f"{run_dir / SUMMARY_FILE} is the one written at start (\"ended\": "
-                        f"false): the run did not end (killed?); the {n} cycles on record are "
-                        "analysed")
-    elif n != summary["cycles"]:
-        raise RunRecordError(f"{timing_path}: {n} rows, but {SUMMARY_FILE} counts "
-                             f"{summary['cycles']} cycles (a truncated or foreign record)")
+    t = load_timing(run_dir / TIMING_FILE, period_ns)
+    warnings = _count_warnings(run_dir, summary, len(t.tick))
+    wake, jitter, compute, deadlines = _cycle_records(t, period_ns, summary["real_time"])
+    if summary["ended"] and deadlines.skipped != summary["skipped_deadlines"]:
+        warnings.append(f"{run_dir / TIMING_FILE} shows {deadlines.skipped} skipped deadlines, "
+                        f"{SUMMARY_FILE} counts {summary['skipped_deadlines']}")
+    changes = _new_changes(t)
+    scalars = {
+        "mode": summary["mode"], "rate_hz": summary["rate_hz"], "cycles": len(t.tick),
+        "overruns": summary["overruns"] if summary["ended"] else None,
+        "skipped_deadlines": deadlines.skipped,
+        "nominal_period_us": period_ns / 1e3,
+        "period_pairs_excluded": deadlines.pairs_excluded,
+    }
+    if summary["real_time"]:
+        sync, delay, bus_scalars = _bus_records(run_dir, summary, t, changes, period_ns, warnings)
+    else:
+        sync, delay, bus_scalars = _stepped_bus_records(t, changes, period_ns)
+    scalars.update(bus_scalars)
+    records = {r.name: r for r in (wake, jitter, compute, sync, delay)}
+    scalars.update(_note2(summary, compute))
+    return TimingReport(run_dir, records, scalars, tuple(warnings))
 
-    wake = [w - d for w, d in zip(t.wake_ns, t.deadline_ns)]
-    compute = [s - w for s, w in zip(t.sent_ns, t.wake_ns)]
+
+def _count_warnings(run_dir: Path, summary: dict, n: int) -> list[str]:
+    """A killed run is analysed with a warning; a row count that disagrees with an ended
+    run's summary is an error."""
+    if not summary["ended"]:
+        return [f"{run_dir / SUMMARY_FILE} is the one written at start (\"ended\": false): the "
+                f"run did not end (killed?); the {n} cycles on record are analysed"]
+    if n != summary["cycles"]:
+        raise RunRecordError(f"{run_dir / TIMING_FILE}: {n} rows, but {SUMMARY_FILE} counts "
+                             f"{summary['cycles']} cycles (a truncated or foreign record)")
+    return []
+
+
+@dataclass(frozen=True, slots=True)
+class DeadlineGaps:
+    """Consecutive deadlines more than one period apart."""
+    pairs_excluded: int      # cycle pairs across a skipped deadline
+    skipped: int             # deadlines never served
+
+
+def _cycle_records(t: TimingRows, period_ns: int,
+                   real_time: bool) -> tuple[Record, Record, Record, DeadlineGaps]:
+    """Wake latency, period jitter and compute time (wall-clock runs only) and the gaps."""
     jitter, pairs_excluded, skipped = [], 0, 0
-    for i in range(1, n):
+    for i in range(1, len(t.tick)):
         steps = (t.deadline_ns[i] - t.deadline_ns[i - 1]) // period_ns
         if steps == 1:
             jitter.append(t.wake_ns[i] - t.wake_ns[i - 1] - period_ns)
         else:
             pairs_excluded += 1
             skipped += steps - 1
-    if summary["ended"] and skipped != summary["skipped_deadlines"]:
-        warnings.append(f"{timing_path} shows {skipped} skipped deadlines, {SUMMARY_FILE} "
-                        f"counts {summary['skipped_deadlines']}")
+    gaps = DeadlineGaps(pairs_excluded, skipped)
+    if not real_time:
+        why = "the simulated clock jumps to each deadline and stands still while a cycle computes"
+        return (Record.not_measured("wake_latency_us", why),
+                Record.not_measured("period_jitter_us", why),
+                Record.not_measured("compute_us", why), gaps)
+    wake = [w - d for w, d in zip(t.wake_ns, t.deadline_ns, strict=True)]
+    compute = [s - w for s, w in zip(t.sent_ns, t.wake_ns, strict=True)]
+    return (Record("wake_latency_us", tuple(wake), "timing.csv wake_ns - deadline_ns"),
+            Record("period_jitter_us", tuple(jitter),
+                   "timing.csv consecutive wake_ns minus the nominal period, pairs across a "
+                   "skipped deadline excluded"),
+            Record("compute_us", tuple(compute),
+                   "timing.csv sent_ns - wake_ns (wake-up to SYNC written)"), gaps)
 
-    changes = _new_changes(t)
-    scalars = {
-        "mode": summary["mode"], "rate_hz": summary["rate_hz"], "cycles": n,
-        "overruns": summary["overruns"] if summary["ended"] else None,
-        "skipped_deadlines": skipped,
-        "nominal_period_us": period_ns / 1e3,
-        "period_pairs_excluded": pairs_excluded,
-    }
-    if summary["real_time"]:
-        sync_ns, rpdo_ns = load_bus_times(run_dir / CAN_LOG_FILE,
-                                          summary["monotonic_to_wall_offset_ns"])
-        sync, sync_info = _sync_jitter(t, sync_ns, period_ns)
-        scalars.update(sync_info)
-        sync_source = (f"{CAN_LOG_FILE} SYNC (0x080) timestamps, 1 us resolution, moved onto "
-                       "the loop clock by monotonic_to_wall_offset_ns")
-        if not sync_info["sync_frames_cyclic"]:
-            warnings.append(f"{run_dir / CAN_LOG_FILE}: no SYNC frame falls within the loop's "
-                            "cycles (is monotonic_to_wall_offset_ns right?)")
-        elif sync_info["sync_outside_cycle_window"]:
-            warnings.append(f"{sync_info['sync_outside_cycle_window']} SYNC frames lie outside "
-                            "their cycle's compute_done_ns..sent_ns (clock offset drift?)")
-        delays, unmatched = _input_delay(t, changes, rpdo_ns, period_ns)
-        delay_source = (f"{CAN_LOG_FILE}: first RPDO1 (0x201..0x27F) frame of the cycle "
-                        "(at or after compute_done_ns, before the next wake-up)")
-        if unmatched:
-            warnings.append(f"{unmatched} input changes have no RPDO1 frame in their cycle "
-                            f"in {CAN_LOG_FILE}")
-    else:
-        sync = []
-        sync_source = ("not measured: stepped run (simulated clock; the wall-clock timestamps "
-                       f"of {CAN_LOG_FILE} do not follow it)")
-        delays, unmatched = _input_delay(t, changes, None, period_ns)
-        delay_source = ("timing.csv compute_done_ns (stepped run: the first RPDO1 is written "
-                        "right after it on the simulated clock)")
 
-    records = {
-        "wake_latency_us": Record("wake_latency_us", tuple(wake), "timing.csv wake_ns - deadline_ns"),
-        "period_jitter_us": Record("period_jitter_us", tuple(jitter),
-                                   "timing.csv consecutive wake_ns minus the nominal period, "
-                                   "pairs across a skipped deadline excluded"),
-        "compute_us": Record("compute_us", tuple(compute),
-                             "timing.csv sent_ns - wake_ns (wake-up to SYNC written)"),
-        "sync_jitter_us": Record("sync_jitter_us", tuple(sync), sync_source),
-        "input_delay_ms": Record("input_delay_ms", tuple(delays), delay_source),
-    }
-    compute_median_s = records["compute_us"].stats()["median"] / 1e6
-    scalars.update({
-        "input_changes": len(changes),
-        "input_delay_unmatched": unmatched,
-        "input_delay_source": delay_source,
-        "note2_estimate_ms": (summary["input_period_s"] + summary["setpoint_period_s"]
-                              + compute_median_s) * 1e3,
-        "note2_estimate_method": "T_S + t_s + median compute_us (seed Note 2: d_I >= T_S)",
-    })
-    return TimingReport(run_dir, records, scalars, tuple(warnings))
+def _bus_records(run_dir: Path, summary: dict, t: TimingRows, changes: list[int], period_ns: int,
+                 warnings: list[str]) -> tuple[Record, Record, dict]:
+    """SYNC jitter and input delay of a real-time run, from can.log on the loop clock."""
+    sync_ns, rpdo_ns = load_bus_times(run_dir / CAN_LOG_FILE, summary["monotonic_to_wall_offset_ns"])
+    sync, scalars = _sync_jitter(t, sync_ns, period_ns)
+    if not scalars["sync_frames_cyclic"]:
+        warnings.append(f"{run_dir / CAN_LOG_FILE}: no SYNC frame falls within the loop's "
+                        "cycles (is monotonic_to_wall_offset_ns right?)")
+    elif scalars["sync_outside_cycle_window"]:
+        warnings.append(f"{scalars['sync_outside_cycle_window']} SYNC frames lie outside "
+                        "their cycle's compute_done_ns..sent_ns (clock offset drift?)")
+    delays, unmatched = _input_delay(t, changes, rpdo_ns, period_ns)
+    delay_source = (f"{CAN_LOG_FILE}: first RPDO1 (0x201..0x27F) frame of the cycle "
+                    "(at or after compute_done_ns, before the next wake-up)")
+    if unmatched:
+        warnings.append(f"{unmatched} input changes have no RPDO1 frame in their cycle "
+                        f"in {CAN_LOG_FILE}")
+    scalars.update({"input_changes": len(changes), "input_delay_unmatched": unmatched,
+                    "input_delay_source": delay_source})
+    return (Record("sync_jitter_us", tuple(sync),
+                   f"{CAN_LOG_FILE} SYNC (0x080) timestamps, 1 us resolution, moved onto the "
+                   "loop clock by monotonic_to_wall_offset_ns"),
+            Record("input_delay_ms", tuple(delays), delay_source), scalars)
+
+
+def _stepped_bus_records(t: TimingRows, changes: list[int],
+                         period_ns: int) -> tuple[Record, Record, dict]:
+    """A stepped run: no SYNC jitter; the input delay on the simulated clock."""
+    delays, unmatched = _input_delay(t, changes, None, period_ns)
+    delay_source = ("timing.csv compute_done_ns (stepped run: the first RPDO1 is written "
+                    "right after it on the simulated clock)")
+    scalars = {"input_changes": len(changes), "input_delay_unmatched": unmatched,
+               "input_delay_source": delay_source}
+    return (Record.not_measured("sync_jitter_us", f"the wall-clock timestamps of {CAN_LOG_FILE} "
+                                "do not follow the simulated clock"),
+            Record("input_delay_ms", tuple(delays), delay_source), scalars)
+
+
+def _note2(summary: dict, compute: Record) -> dict:
+    """The paper's Note 2 estimate of d_I: T_S + t_s + the median compute time."""
+    method = "T_S + t_s + median compute_us (the paper's Note 2: d_I >= T_S)"
+    if not compute.measured:
+        return {"note2_estimate_ms": None,
+                "note2_estimate_method": f"{method}; compute_us is {NOT_MEASURED_STEPPED}"}
+    median_s = compute.stats()["median"] / 1e6
+    return {"note2_estimate_ms": (summary["input_period_s"] + summary["setpoint_period_s"]
+                                  + median_s) * 1e3,
+            "note2_estimate_method": method}
 
 
 # --------------------------------------------------------------------------- output
@@ -476,12 +528,17 @@ def format_table(report: TimingReport) -> str:
     ]
     for name, rec in report.records.items():
         st = rec.stats()
+        if st is None:
+            lines.append(f"{name:<18} {rec.unit:<4} {'-':>7} {NOT_MEASURED_STEPPED}")
+            continue
         lines.append(f"{name:<18} {rec.unit:<4} {st['count']:>7} "
                      + " ".join(f"{_fmt(st[k]):>10}" for k in STAT_KEYS))
     d = report.records["input_delay_ms"].stats()
+    note2 = s["note2_estimate_ms"]
     lines.append(f"input delay d_I: measured median {_fmt(d['median'])} ms, p99 {_fmt(d['p99'])} ms "
                  f"over {s['input_changes']} changes; Note 2 estimate "
-                 f"{s['note2_estimate_ms']:.3f} ms ({s['note2_estimate_method']})")
+                 + (NOT_MEASURED_STEPPED if note2 is None else f"{note2:.3f} ms")
+                 + f" ({s['note2_estimate_method']})")
     for name, rec in report.records.items():
         lines.append(f"  {name}: {rec.source}")
     lines.append(f"percentiles: {PERCENTILE_METHOD}; median: {MEDIAN_METHOD}")
@@ -498,6 +555,12 @@ def plot_histograms(report: TimingReport, path: Path) -> None:
     fig = Figure(figsize=(15, 8), layout="constrained")
     axes = fig.subplots(2, 3).ravel()
     for ax, (name, rec) in zip(axes, report.records.items()):
+        if not rec.measured:
+            ax.set_title(RECORDS[name][2])
+            ax.text(0.5, 0.5, NOT_MEASURED_STEPPED, ha="center", va="center", transform=ax.transAxes)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            continue
         ax.set_title(f"{RECORDS[name][2]} ({rec.stats()['count']} samples)")
         ax.set_xlabel(rec.unit)
         ax.set_ylabel("count")
@@ -523,13 +586,25 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plot", metavar="FILE.png", help="write histograms with log-scale counts")
 
 
+def write_stdout(text: str) -> None:
+    """Print ``text``; a reader that has gone away (``... --json | head``) ends the output,
+    not the command: the rest goes to /dev/null and the exit status stays the command's."""
+    try:
+        print(text, flush=True)
+    except BrokenPipeError:
+        try:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except (OSError, ValueError):    # stdout without a file descriptor (captured)
+            pass
+
+
 def run_stats(args: argparse.Namespace) -> int:
     """Print the table (or JSON) and write the plot; raises StatsError (one line) on failure."""
     report = analyse_run(Path(args.run_dir))
     if args.json:
-        print(json.dumps(report.as_dict(), indent=2, allow_nan=False))
+        write_stdout(json.dumps(report.as_dict(), indent=2, allow_nan=False))
     else:
-        print(format_table(report))
+        write_stdout(format_table(report))
     if args.plot:
         plot_histograms(report, Path(args.plot))
     return 0
