@@ -3,7 +3,7 @@
 
     python tools/timing_stats.py RUN_DIR [--json] [--plot FILE.png]
 
-The same as ``athena-hil stats RUN_DIR``; the logic lives in athena_hil/stats.py
+The same as ``athena-hil stats RUN_DIR``; the logic lives in athena_hil/analysis/stats.py
 (records, percentile method and error rules are documented there).
 """
 
