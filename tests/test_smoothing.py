@@ -1,7 +1,8 @@
-"""The online S-curve generator: seed Eq. 7/8, feasibility rules, continuity, limits, timing, drift."""
+"""The online S-curve generator: the paper's Eq. 7/8, feasibility rules, continuity, limits, timing, drift."""
 
 from __future__ import annotations
 
+import itertools
 import math
 import struct
 
@@ -11,7 +12,18 @@ from hypothesis import strategies as st
 
 from athena_hil.config import load_config
 from athena_hil.core.smoothing import (
-    STRETCH_JERK_FACTOR, AxisSmoother, Smoother, max_speed_to_stop_within, plan_transition,
+    STRETCH_JERK_FACTOR,
+    AxisSmoother,
+    AxisState,
+    PlanExcursion,
+    PlanKind,
+    PlanPiece,
+    PlanState,
+    Smoother,
+    SmootherOutput,
+    TransitionPlan,
+    max_speed_to_stop_within,
+    plan_transition,
     stopping_distance,
 )
 
@@ -21,15 +33,15 @@ DT = N_DT * T_S
 EPS = 1e-9
 
 
-# --------------------------------------------------------------------- the seed's formulas
+# --------------------------------------------------------------------- the paper's formulas
 def eq7(dv, a_max, dt):
-    """Seed Eq. 7 as printed."""
+    """The paper's Eq. 7 as printed."""
     t_act = (2 * dv - dt * a_max) / a_max
     return (dt - t_act) / 2, t_act, (dt - t_act) / 2
 
 
 def eq8(dv, a0, a_max, dt):
-    """Seed Eq. 8 as printed: (t_ru, t_act, t_rd)."""
+    """The paper's Eq. 8 as printed: (t_ru, t_act, t_rd)."""
     den = a0 ** 2 - 2 * a0 * a_max + 2 * a_max ** 2
     t_ru = 2 * (a0 - a_max) * (dv - dt * a_max) / den
     t_act = (dt * (a0 ** 2 - 2 * a_max ** 2) - 2 * dv * (a0 - 2 * a_max)) / den
@@ -101,7 +113,7 @@ def run(axis_events, total_ticks, accel_ticks=N_DT, period=T_S, p0=0.0):
 
 
 def check_invariants(samples, plans, period=T_S):
-    """Every invariant of the issue over one run."""
+    """Every invariant of the smoother over one run: limits, continuity, exact arrival, rest."""
     active = [None] * len(samples)
     for idx, (k0, plan) in enumerate(plans):
         if plan is None:
@@ -281,7 +293,7 @@ def test_no_drift_at_rest_after_motion():
 
 
 def test_cumulative_trapezoid_agrees_with_exact_position():
-    """The seed integrates v with cumtrapz at t_s; the exact pieces differ by at most
+    """The paper integrates v with cumtrapz at t_s; the exact pieces differ by at most
     sum(jerk * t_s^3 / 12) over the ramp ticks (the trapezoid rule's error on a cubic)."""
     events = {10: (5.0, 30.0), 70: (0.0, 30.0), 100: (-10.0, 60.0), 110: (10.0, 60.0), 190: (0.0, 60.0)}
     samples, plans = run(events, 300)
@@ -400,7 +412,7 @@ def test_plan_key_and_excursion_agree_with_the_plan():
 
 @pytest.mark.parametrize("v_target", [1e300, -1e300, 1e12])
 def test_a_transition_too_long_to_plan_is_refused(v_target):
-    """A finite but absurd velocity change is refused (it used to loop for ever); the limit is
+    """A finite but absurd velocity change is refused, not planned for ever; the limit is
     MAX_TRANSITION_TICKS, far beyond any stretched level change of a real config."""
     from athena_hil.core.smoothing import MAX_TRANSITION_TICKS
     with pytest.raises(ValueError, match="would last .* more than"):
@@ -412,3 +424,57 @@ def test_a_transition_too_long_to_plan_is_refused(v_target):
     # a large change well inside the limit (500 s) is still planned, stretched
     plan = plan_transition(0.0, 0.0, 15000.0, 30.0, N_DT, T_S)
     assert plan.stretched and 15000.0 / 30.0 / T_S <= plan.ticks < MAX_TRANSITION_TICKS
+
+
+# --------------------------------------------------------------------- the records
+@pytest.mark.parametrize("v0, a0, v1, a_max, kind", [
+    (1.0, 0.0, 6.0, 30.0, PlanKind.EQ7), (1.75, 30.0, 7.0, 30.0, PlanKind.EQ8),
+    (5.0, 0.0, 10.0, 60.0, PlanKind.NO_HOLD), (-10.0, 0.0, 10.0, 60.0, PlanKind.STRETCHED),
+    (5.0, 0.0, 5.0, 30.0, PlanKind.NONE),
+])
+def test_a_plan_is_a_record_of_named_pieces(v0, a0, v1, a_max, kind):
+    """The plan, its kind, its pieces and its states are named records; the pieces chain
+    (each starts where the one before ends) and end at the plan's end."""
+    plan = plan_transition(v0, a0, v1, a_max, N_DT, T_S)
+    assert isinstance(plan, TransitionPlan) and plan.kind is kind and plan.kind == kind.value
+    assert plan.stretched == (kind is PlanKind.STRETCHED)
+    assert all(type(piece) is PlanPiece for piece in plan.pieces)
+    if kind is PlanKind.NONE:
+        assert (plan.ticks, plan.pieces, plan.dp_end) == (0, (), 0.0)
+        return
+    assert plan.pieces[0].t_start_s == 0.0 and (plan.pieces[0].v, plan.pieces[0].a) == (v0, a0)
+    for before, after in itertools.pairwise(plan.pieces):
+        end = before.state_after(before.t_end_s - before.t_start_s)
+        assert after.t_start_s == before.t_end_s
+        assert (after.dp, after.v, after.a) == pytest.approx(tuple(end), abs=1e-12)
+    state = plan.state_at(plan.duration_s / 2)
+    assert type(state) is PlanState
+    dp, v, a = state
+    assert (dp, v, a) == (state.dp, state.v, state.a)
+    assert plan.state_at(plan.duration_s) == PlanState(plan.dp_end, v1, 0.0)
+    assert plan.duration_s == plan.ticks * T_S
+
+
+def test_an_axis_steps_to_named_states_and_keys_its_plan_by_the_plan():
+    ax = AxisSmoother(1.0, N_DT, T_S)
+    assert ax.step() == AxisState(1.0, 0.0, 0.0)
+    ax.set_target(5.0, 30.0)
+    state = ax.step()
+    assert type(state) is AxisState and state == (ax.p, ax.v, ax.a)
+    assert ax.plan_key == ax.plan == plan_transition(0.0, 0.0, 5.0, 30.0, N_DT, T_S)
+    assert type(ax.plan_excursion()) is PlanExcursion
+    assert ax.plan_excursion().dp_end == ax.plan.dp_end
+
+
+def test_the_smoother_output_is_the_channels_state():
+    cfg = load_config()
+    sm = Smoother(cfg.timing, (1.0, 2.0, 3.0, 0.5), q4_channel=True)
+    sm.set_axis_target(2, -5.0, 30.0)
+    sm.set_axis_target(3, 0.2, 1.2)
+    for _ in range(7):
+        out = sm.step()
+    assert type(out) is SmootherOutput and out == sm.state()
+    z, q4 = sm.axes[2], sm.q4
+    assert (out.z_mm, out.vz_mm_s, out.az_mm_s2) == (z.p, z.v, z.a)
+    assert (out.q4_rad, out.dq4_rad_s, out.ddq4_rad_s2) == (q4.p, q4.v, q4.a)
+    assert (out.x_mm, out.vx_mm_s, out.ax_mm_s2) == (1.0, 0.0, 0.0)

@@ -1,4 +1,4 @@
-"""Space-mouse deflection -> velocity command per axis (seed Definition 1, with hysteresis).
+"""Space-mouse deflection -> velocity command per axis (the paper's Definition 1, with hysteresis).
 
 Each channel (x, y, z and the optional twist) maps |deflection| in [0, 1] to a
 sign-preserving staircase of velocity levels.  With breakpoints b_1 < ... < b_n
@@ -9,12 +9,13 @@ than every breakpoint gap), per axis:
 * level j is LEFT downwards when |d| < b_j - h.
 
 So a hand resting on a breakpoint does not make the level chatter.  With h = 0
-this is exactly the seed's mapping: level = the largest j with |d| >= b_j.
+this is exactly the paper's mapping: level = the largest j with |d| >= b_j.
 The sign of the command is the sign of the current deflection.
 
-Input hygiene (the mapper is the one place that sees raw readings):
-values outside [-1, 1] are clamped and counted; a non-finite value (NaN, +-inf)
-or a value that is not a number is not a deflection: it maps to 0 and is counted.
+Input hygiene (the mapper is the one place that sees raw readings), on every value
+of every sample: values outside [-1, 1] are clamped and counted; a non-finite value
+(NaN, +-inf) or a value that is not a number is not a deflection: it maps to 0 and
+is counted.
 """
 
 from __future__ import annotations
@@ -22,14 +23,26 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from numbers import Real
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 from athena_hil.config import CommandConfig, Staircase
 
 AXES = ("x", "y", "z", "twist")
 
 
-@dataclass(frozen=True)
+class Deflection(NamedTuple):
+    """One space-mouse reading, in device units: nominally in [-1, 1] per channel.
+
+    Not checked here: the input sources pass readings as the device gives them, and
+    :meth:`CommandMapper.map` clamps and counts.  A device without twist reads twist 0.
+    """
+    x: float
+    y: float
+    z: float
+    twist: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
 class AxisCommand:
     """One axis's command.
 
@@ -45,7 +58,7 @@ class AxisCommand:
     level: int
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class MappedCommand:
     """The command for all four channels from one deflection sample, plus input flags."""
     axes: tuple[AxisCommand, AxisCommand, AxisCommand, AxisCommand]   # x, y, z, twist
@@ -62,7 +75,32 @@ class MappedCommand:
 
 
 _REST = AxisCommand(0.0, 0.0, 0)
-_NO_FLAGS = (False, False, False, False)
+
+
+def as_deflection(values: Sequence[float]) -> Deflection:
+    """``values`` as a :class:`Deflection`: a Deflection as it is, any other sequence of
+    3 (x, y, z) or 4 (x, y, z, twist) values through ``Deflection(*values)``.
+
+    Raises ValueError for another number of values (a programming error in the input
+    layer, not a bad reading).
+    """
+    if isinstance(values, Deflection):
+        return values
+    try:
+        n = len(values)
+    except TypeError:
+        raise ValueError(f"deflection: found {values!r}, expected a Deflection (x, y, z, twist)") from None
+    if n not in (3, 4):
+        raise ValueError(f"deflection: found {n} values, expected 3 (x, y, z) or 4 (x, y, z, twist)")
+    return Deflection(*values)
+
+
+def _reading(raw: object) -> float:
+    """``raw`` as a float; NaN for what is not a real number (a string, a bool, None).
+    numpy scalars are numbers.Real and convert."""
+    if isinstance(raw, bool) or not isinstance(raw, Real):
+        return math.nan
+    return float(raw)
 
 
 class _Channel:
@@ -81,15 +119,15 @@ class _Channel:
     def map(self, d: float) -> AxisCommand:
         mag = abs(d)
         bps = self.breakpoints
-        seed_level = 0
-        while seed_level < len(bps) and mag >= bps[seed_level]:
-            seed_level += 1
+        memoryless_level = 0
+        while memoryless_level < len(bps) and mag >= bps[memoryless_level]:
+            memoryless_level += 1
         level = self.level
-        if seed_level >= level:
-            level = seed_level
+        if memoryless_level >= level:
+            level = memoryless_level
         else:
             # Hold the current level until |d| falls below its breakpoint minus h.
-            while level > seed_level and mag < bps[level - 1] - self.hysteresis:
+            while level > memoryless_level and mag < bps[level - 1] - self.hysteresis:
                 level -= 1
         if level == 0:
             if self.level:
@@ -116,52 +154,34 @@ class CommandMapper:
         self.clamped_count = 0
         self.nan_count = 0          # non-finite or non-numeric values
 
-    def map(self, deflection: Sequence[float]) -> MappedCommand:
-        """Map one sample (x, y, z[, twist]); twist is 0 when omitted.
+    def map(self, deflection: Deflection) -> MappedCommand:
+        """Map one sample.
 
-        Raises ValueError for a sample that does not have 3 or 4 values (a
-        programming error in the input layer, not a bad reading).
+        ``deflection``: a :class:`Deflection`; any other sequence of 3 or 4 values is
+        converted by :func:`as_deflection` (ValueError for another count).  Every value is
+        checked: non-finite or not a number -> 0 and flagged, outside [-1, 1] -> clamped
+        and flagged; both are counted.
         """
-        n = len(deflection)
-        if n not in (3, 4):
-            raise ValueError(f"deflection: found {n} values, expected 3 (x, y, z) or 4 (x, y, z, twist)")
-        values = (*deflection, 0.0) if n == 3 else deflection
-        d0, d1, d2, d3 = values
-        # The loop's usual sample: four plain floats in [-1, 1] (NaN fails the comparisons).
-        if (type(d0) is float and type(d1) is float and type(d2) is float and type(d3) is float
-                and -1.0 <= d0 <= 1.0 and -1.0 <= d1 <= 1.0 and -1.0 <= d2 <= 1.0 and -1.0 <= d3 <= 1.0):
-            return self._command(values, _NO_FLAGS, _NO_FLAGS)
-        clean = []
-        clamped = []
-        bad = []
-        for raw in values:
-            # A string or bool is not a reading; numpy scalars are numbers.Real.  A plain float
-            # (every sample of the loop) skips the ABC check, the slow part of this method.
-            if type(raw) is float:
-                d = raw
-            else:
-                d = math.nan if isinstance(raw, bool) or not isinstance(raw, Real) else float(raw)
-            if not math.isfinite(d):
+        clean: list[float] = []
+        clamped: list[bool] = []
+        non_finite: list[bool] = []
+        for raw in as_deflection(deflection):
+            d = _reading(raw)
+            finite = math.isfinite(d)
+            if not finite:
                 self.nan_count += 1
-                clean.append(0.0)
-                bad.append(True)
-                clamped.append(False)
-                continue
-            bad.append(False)
-            if d > 1.0 or d < -1.0:
+                d = 0.0
+            out_of_range = d > 1.0 or d < -1.0
+            if out_of_range:
                 self.clamped_count += 1
                 d = 1.0 if d > 0 else -1.0
-                clamped.append(True)
-            else:
-                clamped.append(False)
             clean.append(d)
-        return self._command(clean, tuple(clamped), tuple(bad))
-
-    def _command(self, clean: Sequence[float], clamped: tuple, bad: tuple) -> MappedCommand:
-        ch = self._channels
-        twist = self._twist.map(clean[3]) if self.config.twist_enabled else _REST
-        axes = (ch[0].map(clean[0]), ch[1].map(clean[1]), ch[2].map(clean[2]), twist)
-        return MappedCommand(axes, clamped, bad)
+            clamped.append(out_of_range)
+            non_finite.append(not finite)
+        x, y, z, twist = clean
+        axes = (self._channels[0].map(x), self._channels[1].map(y), self._channels[2].map(z),
+                self._twist.map(twist) if self.config.twist_enabled else _REST)
+        return MappedCommand(axes, tuple(clamped), tuple(non_finite))
 
     @property
     def levels(self) -> tuple[int, int, int, int]:

@@ -24,10 +24,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
+from athena_hil.core.command import Deflection
 from athena_hil.inputs.scenario import Scenario, ScenarioError, deflection_at_tick, event_ticks, load_scenario
 
-Deflection = tuple[float, float, float, float]
-ZERO_DEFLECTION: Deflection = (0.0, 0.0, 0.0, 0.0)
+ZERO_DEFLECTION = Deflection(0.0, 0.0, 0.0, 0.0)
 
 INPUT_KINDS = ("spacemouse", "scenario", "replay", "sim-spacemouse")
 DEFAULT_SCENARIO = "paper-table1"
@@ -154,8 +154,8 @@ class ScenarioInput(_Opened, InputSource):
         start = self._start()
         i = bisect.bisect_right(self._change_ticks, tick)
         change = start + self._change_times_s[i - 1] if i else None
-        return InputSample(tick, deflection_at_tick(self.scenario, tick, self.period_s, self._event_ticks),
-                           change, None, 0, None)
+        deflection = Deflection(*deflection_at_tick(self.scenario, tick, self.period_s, self._event_ticks))
+        return InputSample(tick, deflection, change, None, 0, None)
 
     def close(self) -> None:
         pass
@@ -271,7 +271,7 @@ class SpaceMouseInput(InputSource):
                         tick, now_s, self._reports - before,
                         f"space mouse: more than {MAX_REPORTS_PER_SAMPLE} reports queued in one "
                         "sample (device or transport faulty)")
-            deflection = (float(state.x), float(state.y), float(state.z), float(state.yaw))
+            deflection = Deflection(float(state.x), float(state.y), float(state.z), float(state.yaw))
         except Exception as exc:    # unplugged: easyhid raises HIDException; anything else is as bad
             self._lose(f"read failed: {type(exc).__name__}: {exc}")
             return self._fault(tick, now_s, self._reports - before, self._lost)
@@ -388,7 +388,7 @@ def _parse_replay(path: Path, reader: Any, period_s: float) -> ReplayRecord:
                                  "expected a number") from None
         if flag == "1":
             ticks.append(tick)
-            deflections.append(tuple(values))
+            deflections.append(Deflection(*values))
         prev_tick, prev_line, last_row = tick, line, row
 
     if last_row is None:
