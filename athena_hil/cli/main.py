@@ -126,12 +126,74 @@ def _json_number(value):
     return value if value is not None and math.isfinite(value) else None
 
 
+# The ik output's names for the kinematic margins: the two insertion margins say what they
+# measure, so that they are not read as the configured workspace limits (limits.workspace.
+# l_ins_mm, the watchdog's l_ins_min / l_ins_max boundaries).
+IK_MARGIN_NAMES = {"l_ins_min": "l_ins_above_rcm", "l_ins_max": "l_ins_below_L",
+                   "E2": "E2", "E2_low": "E2_low", "h": "h", "E3": "E3"}
+
+
+def configured_limit_margins(cfg, tip_mm, q, det_a_normalised) -> dict[str, float | None]:
+    """Margin (> 0 inside) to every configured limit that a pose at rest must respect, keyed
+    by the config key (``_min`` / ``_max`` for the ends of an interval), in that key's unit.
+
+    ``tip_mm`` or ``q`` (q1_mm, q2_mm, q3_rad) may be None: their limits are then None.
+    watchdog.det_stop is the threshold on |det_A_normalised| below which the robot stops.
+    """
+    ws, joints = cfg.limits.workspace, cfg.limits.joints
+    out: dict[str, float | None] = {}
+    l_ins = None if tip_mm is None else math.sqrt(sum(c * c for c in tip_mm))
+    out["limits.workspace.l_ins_mm_min"] = None if l_ins is None else l_ins - ws.l_ins_mm[0]
+    out["limits.workspace.l_ins_mm_max"] = None if l_ins is None else ws.l_ins_mm[1] - l_ins
+    angle = None
+    if tip_mm is not None and l_ins > 0:
+        cos_angle = sum(a * c for a, c in zip(ws.cone_axis, tip_mm, strict=True)) / l_ins
+        angle = math.degrees(math.acos(max(-1.0, min(1.0, cos_angle))))
+    out["limits.workspace.cone_half_angle_deg"] = (
+        None if angle is None else math.degrees(ws.cone_half_angle_rad) - angle)
+    if ws.box_mm is not None:
+        for axis, (lo, hi), i in zip("xyz", ws.box_mm, range(3), strict=True):
+            out[f"limits.workspace.box_mm.{axis}_min"] = None if tip_mm is None else tip_mm[i] - lo
+            out[f"limits.workspace.box_mm.{axis}_max"] = None if tip_mm is None else hi - tip_mm[i]
+    for key, (lo, hi), i in zip(("q1_mm", "q2_mm", "q3_rad"), joints.position[:3], range(3), strict=True):
+        out[f"limits.joints.{key}_min"] = None if q is None else q[i] - lo
+        out[f"limits.joints.{key}_max"] = None if q is None else hi - q[i]
+    out["watchdog.det_stop"] = (None if det_a_normalised is None
+                                else abs(det_a_normalised) - cfg.watchdog.det_stop)
+    return out
+
+
+def _limits_report(cfg, tip_mm, q, det_a_normalised, reachable: bool) -> dict:
+    """``allowed`` (reachable and inside every configured limit), the limits it is outside
+    of (config keys) and every limit's margin."""
+    margins = configured_limit_margins(cfg, tip_mm, q, det_a_normalised)
+    outside = [key for key, m in margins.items() if m is not None and not m > 0]
+    return {"allowed": reachable and not outside, "outside_limits": outside,
+            "limit_margins": margins}
+
+
+def _print_limits(report: dict) -> None:
+    if report["allowed"]:
+        print("allowed: yes (inside every configured limit)")
+    elif report["outside_limits"]:
+        print("allowed: NO, outside " + "; ".join(
+            f"{key} (margin {report['limit_margins'][key]:.6g})" for key in report["outside_limits"]))
+    else:
+        print("allowed: NO (not reachable)")
+    print("limit_margins (> 0 inside, in the unit of the key; - not evaluable):")
+    for key, m in report["limit_margins"].items():
+        print(f"  {key}: {'-' if m is None else format(m, '.6g')}")
+
+
 def _add_ik(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        "ik", help="inverse kinematics of one tip: q1..q3, det(A), reachability margins",
-        description="Closed-form IKM of the tip X Y Z (mm, RCM at the origin), docs/kinematics.md.",
-        epilog=f"exit status: 0 reachable; {EXIT_UNREACHABLE} unreachable (q is null, the failing "
-               f"conditions are named); {EXIT_USAGE_ERROR} bad arguments or config")
+        "ik", help="inverse kinematics of one tip: q1..q3, det(A), reachability, configured limits",
+        description="Closed-form IKM of the tip X Y Z (mm, RCM at the origin), docs/kinematics.md; "
+                    "whether the tip is reachable (the kinematics) and allowed (inside every "
+                    "workspace and joint limit of the config, named by its config key).",
+        epilog=f"exit status: 0 reachable (allowed or not: see 'allowed'); {EXIT_UNREACHABLE} "
+               f"unreachable (q is null, the failing conditions are named); {EXIT_USAGE_ERROR} bad "
+               "arguments or config")
     for axis in "XYZ":
         p.add_argument(axis.lower(), type=_finite_float, metavar=axis, help=f"tip {axis} in mm")
     p.add_argument("--config", default=str(config_mod.DEFAULT_CONFIG_PATH), help="robot.yaml")
@@ -143,16 +205,18 @@ def _add_ik(sub: argparse._SubParsersAction) -> None:
 def _cmd_ik(args: argparse.Namespace) -> int:
     from athena_hil.core.kinematics import CONDITIONS, Kinematics
 
-    kin = Kinematics.from_config(config_mod.load_config(args.config))
+    cfg = config_mod.load_config(args.config)
+    kin = Kinematics.from_config(cfg)
     tip = (args.x, args.y, args.z)
     d = kin.diagnose(tip)
     q = [float(v) for v in kin.ik(tip)] if d.reachable else None
     conditions = [CONDITIONS[n] for n in d.failing] or ([] if d.reachable else ["on a boundary to float precision"])
     report = {"tip_mm": list(tip), "reachable": d.reachable, "q": q,
               "det_A": d.det_A, "det_A_normalised": d.det_A_normalised,
-              "condition_number": d.condition_number, "failing": list(d.failing),
-              "conditions": conditions,
-              "margins": {name: _json_number(m) for name, m in d.margins_mm.items()}}
+              "condition_number": d.condition_number,
+              "failing": [IK_MARGIN_NAMES[n] for n in d.failing], "conditions": conditions,
+              "margins": {IK_MARGIN_NAMES[name]: _json_number(m) for name, m in d.margins_mm.items()},
+              **_limits_report(cfg, tip, q, d.det_A_normalised, d.reachable)}
     if args.json:
         print(json.dumps(report, indent=2, allow_nan=False))
     else:
@@ -166,19 +230,28 @@ def _cmd_ik(args: argparse.Namespace) -> int:
             print("reachable: NO, fails " + "; ".join(conditions))
         print("margins_mm (> 0 inside): " + "  ".join(
             f"{name} {'undefined' if m is None else format(m, '.6g')}" for name, m in report["margins"].items()))
+        _print_limits(report)
     return 0 if d.reachable else EXIT_UNREACHABLE
 
 
 def _add_fk(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        "fk", help="forward kinematics: the tip for joint values q1 q2 q3 (Newton)",
-        description="Tip (mm) whose IKM is Q1 (mm) Q2 (mm) Q3 (rad), by Newton with A from --guess.",
-        epilog=f"exit status: 0 solved; {EXIT_UNREACHABLE} no tip found (no solution or no convergence); "
-               f"{EXIT_USAGE_ERROR} bad arguments or config")
+        "fk", help="forward kinematics: the tip for joint values q1 q2 q3, and the configured limits",
+        description="Tip (mm) whose IKM is Q1 (mm) Q2 (mm) Q3 (rad), solved from E1-E3 "
+                    "(docs/kinematics.md). Where two tips have these joint values (one each side "
+                    "of a det(A) = 0 surface) the one with det(A)'s sign at --guess is given, and "
+                    "the other is shown. Also: whether the pose is allowed (inside every "
+                    "configured workspace and joint limit, named by its config key).",
+        epilog=f"exit status: 0 solved (allowed or not: see 'allowed'); {EXIT_UNREACHABLE} no tip "
+               f"for these joint values (the failing conditions are named); {EXIT_USAGE_ERROR} bad "
+               "arguments or config")
     for name, unit in (("Q1", "mm"), ("Q2", "mm"), ("Q3", "rad")):
         p.add_argument(name.lower(), type=_finite_float, metavar=name, help=f"{name} in {unit}")
-    p.add_argument("--guess", type=_finite_float, nargs=3, metavar=("X", "Y", "Z"),
-                   help="start tip in mm (default: initial_tip_mm of the config)")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--guess", type=_finite_float, nargs=3, metavar=("X", "Y", "Z"),
+                      help="a reachable tip whose sign of det(A) chooses between two tips "
+                           "(default: initial_tip_mm of the config)")
+    mode.add_argument("--det-sign", type=int, choices=(-1, 1), help="choose the tip with this sign of det(A)")
     p.add_argument("--config", default=str(config_mod.DEFAULT_CONFIG_PATH), help="robot.yaml")
     p.add_argument("--json", action="store_true", help="print as JSON")
     _accept_negative_numbers(p)
@@ -188,21 +261,34 @@ def _add_fk(sub: argparse._SubParsersAction) -> None:
 def _cmd_fk(args: argparse.Namespace) -> int:
     from athena_hil.core.kinematics import FKError, Kinematics
 
-    kin = Kinematics.from_config(config_mod.load_config(args.config))
+    cfg = config_mod.load_config(args.config)
+    kin = Kinematics.from_config(cfg)
     q = [args.q1, args.q2, args.q3]
     try:
-        tip = [float(v) for v in kin.fk(q, tip_guess_mm=args.guess)]
+        tip = [float(v) for v in kin.fk(q, tip_guess_mm=args.guess, det_sign=args.det_sign)]
     except FKError as exc:
         if args.json:
-            print(json.dumps({"q": q, "tip_mm": None, "error": str(exc)}, indent=2))
+            print(json.dumps({"q": q, "tip_mm": None, "reachable": False, "error": str(exc),
+                              "failing": list(exc.failing),
+                              **_limits_report(cfg, None, q, None, False)}, indent=2, allow_nan=False))
         print(f"athena-hil fk: error: {exc}", file=sys.stderr)
         return EXIT_UNREACHABLE
-    residual = max(abs(a - b) for a, b in zip(kin.ik(tip), q))
+    residual = max(abs(a - b) for a, b in zip(kin.ik(tip), q, strict=True))
+    det_n = float(kin.det_a(tip)) * cfg.kinematics.q3_row_length_mm
+    others = [[float(c) for c in t] for t in kin.fk_tips(q)
+              if max(abs(a - b) for a, b in zip(t, tip, strict=True)) > 1e-6]
+    report = {"q": q, "tip_mm": tip, "ik_residual": residual, "det_A_normalised": det_n,
+              "other_tip_mm": others[0] if others else None, "reachable": True,
+              **_limits_report(cfg, tip, q, det_n, True)}
     if args.json:
-        print(json.dumps({"q": q, "tip_mm": tip, "ik_residual": residual}, indent=2, allow_nan=False))
+        print(json.dumps(report, indent=2, allow_nan=False))
     else:
         print(f"tip_mm: {tip[0]:.9f} {tip[1]:.9f} {tip[2]:.9f}")
         print(f"ik_residual: {residual:.3g} (max |ik(tip) - q|, mm or rad)")
+        print(f"det_A_normalised: {det_n:.6g}" + (
+            "" if not others else "  (the other tip of these joint values, det(A) of the other "
+            "sign: " + " ".join(f"{c:.9f}" for c in others[0]) + ")"))
+        _print_limits(report)
     return 0
 
 
