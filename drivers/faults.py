@@ -103,7 +103,7 @@ FAULT_KINDS: dict[str, FaultKind] = _kinds(
     # Faults of the bus and its other participants (no node: the whole bus).
     FaultKind("send_error", "the master's CAN adapter refuses its next frames with "
                             "CanOperationError (transmit queue full)", on_bus=True,
-              parameter=FaultParameter("the number of frames refused", "frames", 1, 10_000, 1)),
+              parameter=FaultParameter("the number of frames refused", "", 1, 10_000, 1)),
     FaultKind("bus_off", "the master's CAN controller goes bus-off: one error frame "
                          "(CAN_ERR_BUSOFF), then every send fails and nothing is received",
               on_bus=True),

@@ -352,7 +352,7 @@ class SimulatedAxisDrive:
         if self.rpdo_dropped:
             return
         if len(data) != pdo.layout.size:
-            self.node.emcy.send(EMCY_PDO_LENGTH, 0x11)
+            self.node.emcy.send(EMCY_PDO_LENGTH, ERROR_REGISTER_COMMUNICATION)
             return
         self.rx.update(zip(pdo.objects, pdo.layout.unpack(data), strict=True))
 

@@ -33,8 +33,10 @@ class AxisScale:
     limits: tuple[float, float]
 
     def to_counts(self, q: float) -> int:
-        """Target counts of position ``q`` (axis units); raises :class:`SetpointRefused`."""
-        if not _is_finite_number(q):
+        """Target counts of position ``q`` (axis units); raises :class:`SetpointRefused`.
+
+        ``q`` must be a finite int or float (numpy floats are floats); bool is refused."""
+        if not isinstance(q, (int, float)) or isinstance(q, bool) or not math.isfinite(q):
             raise SetpointRefused(self.axis, self.node_id, q, "not a finite number")
         lo, hi = self.limits
         if not lo <= q <= hi:
@@ -44,7 +46,7 @@ class AxisScale:
 
     def velocity_to_counts(self, dq: float) -> int:
         """Velocity ``dq`` (axis units/s) as counts/s (0x60B1); raises :class:`SetpointRefused`."""
-        if not _is_finite_number(dq):
+        if not isinstance(dq, (int, float)) or isinstance(dq, bool) or not math.isfinite(dq):
             raise SetpointRefused(self.axis, self.node_id, dq, "velocity not a finite number")
         return self._checked(round(self.sign * dq * self.counts_per_unit), dq)
 
@@ -65,12 +67,6 @@ class AxisScale:
             raise SetpointRefused(self.axis, self.node_id, value,
                                   f"{counts} counts is outside int32 [{INT32_MIN}, {INT32_MAX}]")
         return counts
-
-
-def _is_finite_number(value: object) -> bool:
-    """A finite int or float (numpy floats included); bool is not a number here."""
-    return (isinstance(value, (int, float)) and not isinstance(value, bool)
-            and math.isfinite(value))
 
 
 def axis_scales(cfg) -> tuple[AxisScale, ...]:
