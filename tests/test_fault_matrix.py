@@ -12,14 +12,15 @@ import json
 
 import pytest
 
+from athena_hil.shell import outcome
 from athena_hil.sim import faultmatrix as fm
 
 CTX = fm.Context()
 CASES = fm.all_cases(CTX)
 FAST = [c for c in CASES if c.fast]
 JSON_KEYS = {"fault", "expected", "observed", "standstill_s", "max_abs_accel_mm_s2",
-             "records_lost", "passed"}
-# The hazards of issue 7, by the kind each row carries.
+             "records_lost", "passed", "expected_outcome", "outcome", "expected_exit", "exit_code"}
+# The hazards the matrix covers, by the kind each row carries.
 REQUIRED_KINDS = {
     "emcy", "heartbeat_lost", "stale_tpdo", "following_error", "can_send_error", "bus_off",
     "bus_silence", "spacemouse_unplugged", "spacemouse_backlog", "deflection_nan",
@@ -42,6 +43,25 @@ def test_every_hazard_of_the_issue_has_a_row_and_the_subset_is_representative():
     assert 4 <= len(FAST) <= 8 and len({c.kind for c in FAST}) == len(FAST)
 
 
+def test_each_row_expects_the_outcome_of_its_kind():
+    """A fault row expects a fault stop (exit 4), a signal row an operator stop (exit 0), a
+    refused configuration a refused start (exit 5), a boundary push a completed run."""
+    by_kind = {}
+    for c in CASES:
+        by_kind.setdefault(c.kind, set()).add(c.outcome)
+    for kind in ("emcy", "heartbeat_lost", "stale_tpdo", "following_error", "can_send_error",
+                 "bus_off", "bus_silence", "spacemouse_unplugged", "overrun_burst", "det_sign_change"):
+        assert by_kind[kind] == {outcome.FAULT_STOP}, kind
+    assert by_kind["sigint"] == by_kind["sigterm"] == {outcome.OPERATOR_STOP}
+    assert by_kind["sdo_refused"] == {outcome.REFUSED}
+    for kind in ("workspace_box", "joint_limit", "singularity", "unreachable_tip", "startup_pose",
+                 "unknown_node_frames", "spacemouse_backlog", "overrun_burst_below_limit"):
+        assert by_kind[kind] == {outcome.COMPLETED}, kind
+    assert fm.EXIT_OF_OUTCOME == {outcome.COMPLETED: 0, outcome.OPERATOR_STOP: 0,
+                                  outcome.FAULT_STOP: outcome.EXIT_FAULT_STOP,
+                                  outcome.REFUSED: outcome.EXIT_REFUSED}
+
+
 @pytest.mark.parametrize("case", FAST, ids=[c.kind for c in FAST])
 def test_representative_row_passes(case, tmp_path):
     row = fm.run_case(CTX, case, tmp_path)
@@ -60,6 +80,26 @@ def test_a_row_whose_reaction_does_not_happen_fails(tmp_path):
     assert not row.passed
     assert any("no drive_emcy event" in f for f in row.failures)
     assert any("no quick stop" in f for f in row.failures)
+
+
+@pytest.mark.parametrize("expected", [outcome.FAULT_STOP, outcome.OPERATOR_STOP, outcome.REFUSED])
+def test_a_row_whose_run_ends_otherwise_than_expected_fails_on_its_exit_status(tmp_path, expected):
+    """The exit status is checked per row: a completed run does not pass as a fault stop,
+    an operator stop or a refused start, even where every other check would pass."""
+    def run(ctx, work, row):
+        rec = ctx.run(work / "run", "--duration", "0.3")
+        fm.check_exit(rec, row)
+
+    case = fm.Case("undisturbed", "negative", "-", run, outcome=expected)
+    row = fm.run_case(CTX, case, tmp_path)
+    assert not row.passed and row.exit_code == 0 and row.outcome == outcome.COMPLETED
+    want = fm.EXIT_OF_OUTCOME[expected]
+    if want != 0:
+        assert any(f.startswith(f"exit 0, expected {want} ({expected})") for f in row.failures), row.failures
+    assert f"outcome 'completed', expected {expected!r}" in row.failures
+    ok = fm.run_case(CTX, fm.Case("undisturbed", "negative", "-", run, outcome=outcome.COMPLETED),
+                     tmp_path / "ok")
+    assert ok.passed and ok.failures == []
 
 
 def test_a_missing_record_row_counts_as_lost(tmp_path):
@@ -89,7 +129,9 @@ def test_json_output_has_the_required_keys(capsys):
         assert isinstance(r["passed"], bool) and r["passed"]
         assert r["records_lost"] == 0
         assert r["standstill_s"] is None or r["standstill_s"] >= 0
-    emcy = rows[0]
+    emcy, sdo = rows
+    assert (emcy["exit_code"], emcy["expected_exit"], emcy["outcome"]) == (4, 4, "fault_stop")
+    assert (sdo["exit_code"], sdo["expected_exit"], sdo["outcome"]) == (5, 5, "refused")
     # quick stop: the drives brake on their own within the loop's hold before disable
     assert 0 < emcy["standstill_s"] <= (fm.quick_stop_hold_ticks(CTX.cfg) + 2) * CTX.t_s
     assert len(emcy["measured_joint_decel"]) == 4
@@ -100,9 +142,10 @@ def test_table_lists_every_column_and_a_summary(tmp_path):
     table = fm.format_table(rows)
     header = table.splitlines()[0]
     for col in ("fault", "expected reaction", "observed reaction", "time to standstill",
-                "max \\|a\\|", "records lost", "passed"):
+                "max \\|a\\|", "records lost", "exit (outcome)", "passed"):
         assert col in header
     assert table.splitlines()[-1].startswith("1 rows, 1 fault kinds, 1 passed, 0 failed")
+    assert "| 5 (refused) |" in table.splitlines()[2]
 
 
 @pytest.mark.fault_matrix

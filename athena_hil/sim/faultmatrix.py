@@ -25,13 +25,18 @@ Definitions used in the columns:
   ``max_acceleration``).
 - **records lost**: ``summary.json`` ``records.records_lost`` plus any
   difference between trajectory.csv rows and ``cycles``; must be 0.
+- **exit status**: every row expects an outcome (``summary.json`` ``outcome``) and
+  its exit status: a fault row a fault stop (exit 4), a signal row an operator stop
+  (exit 0), a row without a stop a completed run (exit 0), a refused start exit 5.
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import io
+import itertools
 import json
 import math
 import signal
@@ -49,8 +54,9 @@ import yaml
 
 from athena_hil import config as config_mod
 from athena_hil.core.kinematics import Kinematics
+from athena_hil.shell import outcome as outcome_mod
 from athena_hil.shell.loop import quick_stop_hold_ticks
-from athena_hil.shell.recorder import read_csv_rows
+from athena_hil.shell.recorder import RecorderError, read_csv_rows
 
 XYZ = ("x", "y", "z")
 Q_COLUMNS = ("q1_mm", "q2_mm", "q3_rad", "q4_rad")
@@ -61,6 +67,14 @@ FAULT_TICK_TOLERANCE = 1e-9
 CLEARANCE_USED = 0.2
 CW_QUICK_STOP = 0x02
 COB_SYNC = 0x080
+# The exit status of ``athena-hil run`` for each outcome a row can expect.
+EXIT_OF_OUTCOME = {outcome_mod.COMPLETED: outcome_mod.EXIT_OK,
+                   outcome_mod.OPERATOR_STOP: outcome_mod.EXIT_OK,
+                   outcome_mod.FAULT_STOP: outcome_mod.EXIT_FAULT_STOP,
+                   outcome_mod.REFUSED: outcome_mod.EXIT_REFUSED}
+# Overruns in a row the real-time signal rows allow: on a busy machine the loop may stall
+# for many periods, and those rows are about the signal, not an overrun stop.
+SIGNAL_ROW_OVERRUNS = 1_000_000
 
 
 # --------------------------------------------------------------------------- rows
@@ -70,6 +84,7 @@ class MatrixRow:
     fault: str
     kind: str
     expected: str
+    expected_outcome: str = outcome_mod.FAULT_STOP
     observed: str = ""
     standstill_s: float | None = None
     max_abs_accel_mm_s2: float | None = None
@@ -78,10 +93,14 @@ class MatrixRow:
     failures: list[str] = field(default_factory=list)
     measured_joint_decel: list[float] | None = None   # per joint, axis units/s^2 (quick stops)
     runtime_s: float = 0.0
+    exit_code: int | None = None      # of the row's (first) run
+    outcome: str | None = None        # summary.json "outcome" of that run
 
     def as_json(self) -> dict:
         return {"fault": self.fault, "kind": self.kind, "expected": self.expected,
-                "observed": self.observed, "standstill_s": _round(self.standstill_s),
+                "observed": self.observed, "expected_outcome": self.expected_outcome,
+                "outcome": self.outcome, "expected_exit": EXIT_OF_OUTCOME[self.expected_outcome],
+                "exit_code": self.exit_code, "standstill_s": _round(self.standstill_s),
                 "max_abs_accel_mm_s2": _round(self.max_abs_accel_mm_s2),
                 "records_lost": self.records_lost, "passed": self.passed,
                 "failures": self.failures,
@@ -102,6 +121,7 @@ class Case:
     expected: str
     run: Callable[["Context", Path, MatrixRow], None]
     fast: bool = False          # in the subset the unit tests run
+    outcome: str = outcome_mod.FAULT_STOP   # how the row's run must end (summary.json "outcome")
 
 
 # --------------------------------------------------------------------------- one run's record
@@ -257,10 +277,10 @@ def measure_quick_stop(ctx: Context, log_path: Path) -> MeasuredStop | None:
     silent = [nodes[k] for k in range(len(nodes)) if not any(j >= s0 for j in series[k])]
     for k, ser in enumerate(series):
         js = sorted(ser)
-        for ja, jb in zip(js, js[1:]):
+        for ja, jb in itertools.pairwise(js):
             if jb >= s0 and ser[ja] != ser[jb]:
                 last_move = jb if last_move is None else max(last_move, jb)
-        for ja, jb, jc in zip(js, js[1:], js[2:]):
+        for ja, jb, jc in zip(js[:-2], js[1:-1], js[2:], strict=True):
             if jc >= s0:
                 v1 = (ser[jb] - ser[ja]) / ((jb - ja) * t_s)
                 v2 = (ser[jc] - ser[jb]) / ((jc - jb) * t_s)
@@ -281,7 +301,7 @@ def measure_quick_stop(ctx: Context, log_path: Path) -> MeasuredStop | None:
     tip_a = None
     if len(tips) >= 3:
         tip_a = 0.0
-        for (ja, a), (jb, b), (jc, c) in zip(tips, tips[1:], tips[2:]):
+        for (ja, a), (jb, b), (jc, c) in zip(tips[:-2], tips[1:-1], tips[2:], strict=True):
             if jc >= s0:
                 for i in range(3):
                     acc = ((c[i] - b[i]) / (jc - jb) - (b[i] - a[i]) / (jb - ja)) / (t_s * t_s)
@@ -307,9 +327,26 @@ def _expect_event(run: RunRecord, kind: str, at_s: float, bound_s: float, fails:
     return ev
 
 
-def _started(run: RunRecord, fails: list[str]) -> bool:
-    if run.code != 0 or run.summary is None or not run.traj:
-        fails.append(f"run failed: exit {run.code}: {run.stderr.strip().splitlines()[-1:] or ''}")
+def check_exit(run: RunRecord, row: MatrixRow) -> None:
+    """The run's exit status and summary.json outcome are the row's expected outcome's; the
+    first run of a row is the one reported."""
+    if row.exit_code is None:
+        row.exit_code = run.code
+        row.outcome = run.summary.get("outcome") if run.summary else None
+    want = EXIT_OF_OUTCOME[row.expected_outcome]
+    if run.code != want:
+        last = run.stderr.strip().splitlines()[-1:] or ""
+        row.failures.append(f"exit {run.code}, expected {want} ({row.expected_outcome}): {last}")
+    got = run.summary.get("outcome") if run.summary else None
+    if run.summary is not None and got != row.expected_outcome:
+        row.failures.append(f"outcome {got!r}, expected {row.expected_outcome!r}")
+
+
+def _started(run: RunRecord, row: MatrixRow) -> bool:
+    """The run ran (a summary and a trajectory) and ended with the row's expected exit status."""
+    check_exit(run, row)
+    if run.summary is None or not run.traj:
+        row.failures.append(f"run failed: exit {run.code}: {run.stderr.strip().splitlines()[-1:] or ''}")
         return False
     return True
 
@@ -323,7 +360,7 @@ def _check_nothing_after(ctx: Context, run: RunRecord, qs_row: int, fails: list[
     for m in can.LogReader(str(run.out / "can.log")):
         if 0x200 < m.arbitration_id < 0x280 and len(m.data) == 6:
             last[m.arbitration_id] = _rpdo1(m)
-    for s, q in zip(axis_scales(ctx.cfg), held):
+    for s, q in zip(axis_scales(ctx.cfg), held, strict=True):
         cw, target = last.get(0x200 + s.node_id, (None, None))
         if cw != 0x0F or target != s.to_counts(q):
             fails.append(f"node {s.node_id}: the last RPDO1 on the bus is {cw, target}, expected "
@@ -336,7 +373,7 @@ def check_quick_stop(ctx: Context, run: RunRecord, row: MatrixRow, fault_s: floa
     """A drive-side fault: detected within ``bound_s``, quick stop, no new setpoint after it,
     the drives at rest (measured) before the hold ends, joint deceleration within 0x6085."""
     fails = row.failures
-    if not _started(run, fails):
+    if not _started(run, row):
         return
     row.records_lost = records_lost(run, fails)
     ev = _expect_event(run, kinds[0], fault_s, bound_s, fails, contains)
@@ -372,7 +409,7 @@ def check_quick_stop(ctx: Context, run: RunRecord, row: MatrixRow, fault_s: floa
         fails.append("an RPDO1 after the quick stop carries a new target")
     limits = ctx.cfg.limits.joints.max_acceleration
     scales_counts = [1.0 / a.counts_per_unit for a in ctx.cfg.drives.axes]
-    for k, (a, lim, c) in enumerate(zip(m.joint_decel, limits, scales_counts)):
+    for k, (a, lim, c) in enumerate(zip(m.joint_decel, limits, scales_counts, strict=True)):
         # two counts of quantisation in a second difference
         if a > lim * 1.02 + 4 * c / ctx.t_s ** 2:
             fails.append(f"q{k + 1} measured deceleration {a:.4g} > 0x6085 {lim:g}")
@@ -404,7 +441,7 @@ def check_controlled_stop(ctx: Context, run: RunRecord, row: MatrixRow, event_ki
     """Detected within bound, controlled stop (setpoints sent throughout), at rest within dt,
     |a| <= a_max, the state STOPPED at the end."""
     fails = row.failures
-    if not _started(run, fails):
+    if not _started(run, row):
         return
     row.records_lost = records_lost(run, fails)
     ev = (_expect_event(run, event_kind, at_s, bound_s, fails, contains) if at_s is not None
@@ -445,7 +482,7 @@ def _check_joint_steps(ctx: Context, run: RunRecord, fails: list[str]) -> None:
         if not all(math.isfinite(v) for v in q):
             fails.append(f"{name}: a non-finite setpoint was recorded")
             continue
-        step = max((abs(b - a) for a, b in zip(q, q[1:])), default=0.0)
+        step = max((abs(b - a) for a, b in itertools.pairwise(q)), default=0.0)
         if step > vmax[k] * ctx.t_s * (1 + 1e-9):
             fails.append(f"{name}: a step of {step:.4g} per cycle > max_velocity x t_s")
 
@@ -585,7 +622,7 @@ def case_overrun_below_limit() -> Case:
         rec = ctx.run(work / "run", "--scenario", str(_moving_scenario(ctx, work)),
                       "--fault", f"overrun@{FAULT_S:g}={n}")
         fails = row.failures
-        if not _started(rec, fails):
+        if not _started(rec, row):
             return
         row.records_lost = records_lost(rec, fails)
         s = rec.summary
@@ -597,7 +634,7 @@ def case_overrun_below_limit() -> Case:
         row.observed = (f"{s['overruns']} overruns, {s['skipped_deadlines']} deadlines skipped; "
                         "no stop, scenario completed")
     return Case(f"overrun@{FAULT_S:g}=N-1", "overrun_burst_below_limit",
-                "N-1 overruns: counted, deadlines skipped, no stop", run)
+                "N-1 overruns: counted, deadlines skipped, no stop", run, outcome=outcome_mod.COMPLETED)
 
 
 def case_hid_backlog() -> Case:
@@ -608,7 +645,7 @@ def case_hid_backlog() -> Case:
         rec = ctx.run(work / "run", *_sim_mouse(ctx, work, f"hid_backlog@{release:g}={n}", events))
         ref = ctx.run(work / "ref", *_sim_mouse(ctx, work, None, events))
         fails = row.failures
-        if not (_started(rec, fails) and _started(ref, fails)):
+        if not (_started(rec, row) and _started(ref, row)):
             return
         row.records_lost = records_lost(rec, fails)
         _, timing = read_csv_rows(rec.out / "timing.csv", ("tick", "reports_drained"))
@@ -631,7 +668,7 @@ def case_hid_backlog() -> Case:
                         "after the release; trajectory = the run without backlog")
     return Case(f"hid_backlog@{FAULT_S:g}=1000 (sim-spacemouse)", "spacemouse_backlog",
                 "1000 queued reports drained in one sample: no motion after the hand lets go", run,
-                fast=True)
+                fast=True, outcome=outcome_mod.COMPLETED)
 
 
 def case_hid_overrange() -> Case:
@@ -640,7 +677,7 @@ def case_hid_overrange() -> Case:
         rec = ctx.run(work / "run", *_sim_mouse(ctx, work, "hid_overrange@0.5=4",
                                                [(0.1, (0.0, 0.0, 0.4))], duration_s=2.0))
         fails = row.failures
-        if not _started(rec, fails):
+        if not _started(rec, row):
             return
         row.records_lost = records_lost(rec, fails)
         s = rec.summary
@@ -659,7 +696,7 @@ def case_hid_overrange() -> Case:
         row.observed = (f"deflection up to {max(in_z):.2f}: {s['input_clamped']} values clamped and "
                         f"counted; |v| <= {vmax:g} mm/s (top level)")
     return Case("hid_overrange@0.5=4 (sim-spacemouse)", "deflection_out_of_range",
-                "clamped to [-1, 1] and counted: at most the top level, no stop", run)
+                "clamped to [-1, 1] and counted: at most the top level, no stop", run, outcome=outcome_mod.COMPLETED)
 
 
 def case_nan_replay() -> Case:
@@ -686,7 +723,7 @@ def case_nan_replay() -> Case:
         (src / "trajectory.csv").write_text("\n".join(lines) + "\n")
         rec = ctx.run(work / "run", "--input", "replay", "--replay", str(src))
         fails = row.failures
-        if not _started(rec, fails):
+        if not _started(rec, row):
             return
         row.records_lost = records_lost(rec, fails)
         s = rec.summary
@@ -709,14 +746,14 @@ def case_nan_replay() -> Case:
                         "finite and sent")
     return Case(f"replay with NaN/inf deflections from {FAULT_S:g} s", "deflection_nan",
                 "NaN/inf zeroed (that axis to rest through the smoother), counted; never a setpoint",
-                run)
+                run, outcome=outcome_mod.COMPLETED)
 
 
 def case_hid_silent() -> Case:
     def run(ctx: Context, work: Path, row: MatrixRow) -> None:
         rec = ctx.run(work / "run", *_sim_mouse(ctx, work, f"hid_silent@{FAULT_S:g}"))
         fails = row.failures
-        if not _started(rec, fails):
+        if not _started(rec, row):
             return
         row.records_lost = records_lost(rec, fails)
         timeout = ctx.cfg.watchdog.input_timeout_s
@@ -737,7 +774,8 @@ def case_hid_silent() -> Case:
         row.observed = (f"input_stale at {ev['time_s']:.2f} s; paused, at rest "
                         f"{rest_s - ev['time_s']:.2f} s later")
     return Case(f"hid_silent@{FAULT_S:g} (sim-spacemouse)", "spacemouse_silent",
-                "no report while deflected for input_timeout_s: pause (targets 0), at rest within dt", run)
+                "no report while deflected for input_timeout_s: pause (targets 0), at rest within dt", run,
+                outcome=outcome_mod.COMPLETED)
 
 
 def case_start_pose() -> Case:
@@ -745,24 +783,25 @@ def case_start_pose() -> Case:
         tip = (206.0, 146.0, -104.0)
         rec = ctx.run(work / "run", "--sim-initial-tip", *map(str, tip), "--duration", "1.0")
         fails = row.failures
-        if not _started(rec, fails):
+        if not _started(rec, row):
             return
         row.records_lost = records_lost(rec, fails)
         s = rec.summary
         first = [float(rec.traj[0][c]) for c in Q_COLUMNS]
-        jump = max(abs(a - b) for a, b in zip(first, s["start_q"]))
+        jump = max(abs(a - b) for a, b in zip(first, s["start_q"], strict=True))
         if jump > 1e-9:
             fails.append(f"first setpoint differs from the measured position by {jump:g}")
-        if max(abs(a - b) for a, b in zip(s["start_tip_mm"], tip)) > 5e-3:
+        if max(abs(a - b) for a, b in zip(s["start_tip_mm"], tip, strict=True)) > 5e-3:
             fails.append(f"start tip {s['start_tip_mm']} is not the drives' pose {tip}")
-        if max(abs(a - b) for a, b in zip(s["start_tip_mm"], ctx.x0)) < 1.0:
+        if max(abs(a - b) for a, b in zip(s["start_tip_mm"], ctx.x0, strict=True)) < 1.0:
             fails.append("the start pose was not different from X0")
         _check_joint_steps(ctx, rec, fails)
         row.max_abs_accel_mm_s2 = max_tip_accel(rec)
         row.observed = (f"drives at tip {[round(c, 3) for c in s['start_tip_mm']]}; first setpoint "
                         f"= measured q (|diff| {jump:.1g}); no jump")
     return Case("--sim-initial-tip 206 146 -104", "startup_pose",
-                "bumpless: first setpoint = the measured position, no step above max_velocity x t_s", run)
+                "bumpless: first setpoint = the measured position, no step above max_velocity x t_s", run,
+                outcome=outcome_mod.COMPLETED)
 
 
 def case_foreign_frames() -> Case:
@@ -770,7 +809,7 @@ def case_foreign_frames() -> Case:
         rec = ctx.run(work / "run", "--fault", "foreign_frames@0.5")
         ref = ctx.run(work / "ref")
         fails = row.failures
-        if not (_started(rec, fails) and _started(ref, fails)):
+        if not (_started(rec, row) and _started(ref, row)):
             return
         row.records_lost = records_lost(rec, fails)
         n = rec.summary["drive_counters"]["unexpected_frames"]
@@ -789,7 +828,7 @@ def case_foreign_frames() -> Case:
                         "to the undisturbed run")
     return Case("foreign_frames@0.5 (node 0x7F)", "unknown_node_frames",
                 "counted and logged once per id; nothing else changes (= undisturbed run)", run,
-                fast=True)
+                fast=True, outcome=outcome_mod.COMPLETED)
 
 
 def case_sdo_refuse() -> Case:
@@ -798,12 +837,13 @@ def case_sdo_refuse() -> Case:
         rec = ctx.run(out, "--fault", "sdo_refuse@0:3=0x6065")
         fails = row.failures
         msg = rec.stderr.strip().splitlines()[-1] if rec.stderr.strip() else ""
-        if rec.code != 2:
-            fails.append(f"exit code {rec.code}, expected 2 (refused)")
+        check_exit(rec, row)
         if "node 3" not in msg or "0x6065" not in msg or "Traceback" in rec.stderr:
             fails.append(f"the refusal does not name node 3 and 0x6065: {msg!r}")
-        if rec.summary is not None or rec.traj:
+        if rec.traj or (out / "timing.csv").exists():
             fails.append("a run was recorded")
+        if rec.summary is not None and "0x6065" not in rec.summary.get("refused", ""):
+            fails.append(f"summary.json does not say why the start was refused: {rec.summary}")
         moved = []
         if (out / "can.log").exists():
             moved = [m for m in can.LogReader(str(out / "can.log"))
@@ -813,7 +853,7 @@ def case_sdo_refuse() -> Case:
         row.observed = f"refused (exit {rec.code}): {msg[:90]}; no RPDO, no SYNC on the bus"
     return Case("sdo_refuse@0:3=0x6065", "sdo_refused",
                 "the run refuses to start, names node 3 and 0x6065; nothing sent to move", run,
-                fast=True)
+                fast=True, outcome=outcome_mod.REFUSED)
 
 
 # ---- kinematics: forced det(A) sign change
@@ -885,7 +925,7 @@ def case_singularity() -> Case:
         scen = ctx.write_scenario(work / "sing.yaml", [(0.1, direction)], 6.0)
         rec = ctx.run(work / "run", "--config", str(cfg), "--scenario", str(scen))
         fails = row.failures
-        if not _started(rec, fails):
+        if not _started(rec, row):
             return
         row.records_lost = records_lost(rec, fails)
         det = [abs(v) for v in rec.col("det_A_normalised")]
@@ -900,7 +940,8 @@ def case_singularity() -> Case:
         row.observed = (f"slowed by det_A at {_fmt_s(ev and ev['time_s'])}; min |det A| "
                         f"{min(det):.4f} (det_stop {stop}, det_warn {warn}); at rest, pushing")
     return Case("singularity approach (det_warn/det_stop raised near X0)", "singularity",
-                "speed scaled in the det band; at rest before det_stop, never below it", run)
+                "speed scaled in the det band; at rest before det_stop, never below it", run,
+                outcome=outcome_mod.COMPLETED)
 
 
 # ---- boundaries
@@ -939,7 +980,7 @@ def _box_distance(axis: int, side: int):
 
 
 def _tips(rec: RunRecord) -> list[tuple[float, float, float]]:
-    return list(zip(rec.col("x_mm"), rec.col("y_mm"), rec.col("z_mm")))
+    return list(zip(rec.col("x_mm"), rec.col("y_mm"), rec.col("z_mm"), strict=True))
 
 
 def _l_ins_distance(side: int):
@@ -956,7 +997,7 @@ def _cone_distance(half_deg: float):
         out = []
         for p in _tips(rec):
             l = math.hypot(*p)
-            alpha = math.acos(max(-1.0, min(1.0, sum(a * b for a, b in zip(p, axis)) / l)))
+            alpha = math.acos(max(-1.0, min(1.0, sum(a * b for a, b in zip(p, axis, strict=True)) / l)))
             out.append(l * math.sin(half - alpha))
         return out
     return dist
@@ -964,7 +1005,7 @@ def _cone_distance(half_deg: float):
 
 def _ray_distance(kin: Kinematics, p, u, name: str, reach_mm: float = 60.0) -> float:
     """Distance from p along unit u to where kinematic margin ``name`` reaches 0 (bisection)."""
-    at = lambda s: kin.margins(tuple(pi + s * ui for pi, ui in zip(p, u)))[name]   # noqa: E731
+    at = lambda s: kin.margins(tuple(pi + s * ui for pi, ui in zip(p, u, strict=True)))[name]   # noqa: E731
     if at(reach_mm) > 0:
         return math.inf
     lo, hi = 0.0, reach_mm
@@ -978,7 +1019,7 @@ def _kinematic_distance(name: str):
     def dist(ctx: Context, rec: RunRecord) -> list[float]:
         tips = _tips(rec)
         start, end = tips[0], tips[-1]
-        d = [e - s for s, e in zip(start, end)]
+        d = [e - s for s, e in zip(start, end, strict=True)]
         n = math.hypot(*d) or 1.0
         u = [c / n for c in d]
         return [_ray_distance(ctx.kin, p, u, name) for p in tips[::10] + tips[-1:]]
@@ -1038,7 +1079,7 @@ def boundaries(ctx: Context) -> list[Boundary]:
             clear_q = (lambda kk: lambda c: c.cfg.watchdog.limit_clearance_mm
                        * math.hypot(*(-c.kin.jacobian(c.x0))[kk]))(k)
             out.append(Boundary(f"q{k + 1}_{'max' if side > 0 else 'min'}", defl, None,
-                                (lambda kk, r: lambda d: _open_config(d, kk, r))(k, rng),
+                                functools.partial(_open_config, joint=k, joint_range=rng),
                                 _joint_distance(k, side, rng), clear_q, duration_s=5.0))
     return out
 
@@ -1081,7 +1122,7 @@ def _boundary_case(b: Boundary) -> Case:
             args += ["--sim-initial-tip", *map(str, b.start_tip)]
         rec = ctx.run(work / "run", *args)
         fails = row.failures
-        if not _started(rec, fails):
+        if not _started(rec, row):
             return
         row.records_lost = records_lost(rec, fails)
         ev = rec.first_event("slowdown", b.name + ":")
@@ -1111,7 +1152,7 @@ def _boundary_case(b: Boundary) -> Case:
     return Case(f"full deflection {tuple(round(c, 2) for c in b.direction)} into {b.name}{start}",
                 _boundary_kind(b.name),
                 f"never past the clearance ({unit}); at rest inside while pushing; |a| <= a_max",
-                run, b.fast)
+                run, b.fast, outcome=outcome_mod.COMPLETED)
 
 
 def case_unreachable() -> Case:
@@ -1119,13 +1160,13 @@ def case_unreachable() -> Case:
         path = ctx.write_config(work / "robot.yaml", _open_config)
         cctx = Context(path)
         target = tuple(1.3 * c for c in ctx.x0)          # beyond E3 along the instrument
-        d = [t - s for s, t in zip(ctx.x0, target)]
+        d = [t - s for s, t in zip(ctx.x0, target, strict=True)]
         n = max(abs(c) for c in d)
         defl = tuple(c / n for c in d)
         scen = ctx.write_scenario(work / "far.yaml", [(0.1, defl)], 6.0)
         rec = ctx.run(work / "run", "--config", str(path), "--scenario", str(scen))
         fails = row.failures
-        if not _started(rec, fails):
+        if not _started(rec, row):
             return
         row.records_lost = records_lost(rec, fails)
         tips = _tips(rec)
@@ -1136,7 +1177,7 @@ def case_unreachable() -> Case:
         lo, hi = 0.0, 200.0
         for _ in range(50):
             mid = 0.5 * (lo + hi)
-            p = tuple(e + mid * c for e, c in zip(end, u))
+            p = tuple(e + mid * c for e, c in zip(end, u, strict=True))
             lo, hi = (mid, hi) if cctx.kin.diagnose(p).reachable else (lo, mid)
         margin = cctx.cfg.watchdog.kinematic_margin_mm
         if lo < (1.0 - CLEARANCE_USED) * margin:
@@ -1151,21 +1192,39 @@ def case_unreachable() -> Case:
                         f"push (kinematic margin {margin:g} mm)")
     return Case("scenario toward an unreachable tip (1.3 x X0; workspace limits opened)",
                 "unreachable_tip", "stops inside, reachable, >= kinematic_margin_mm from the boundary",
-                run)
+                run, outcome=outcome_mod.COMPLETED)
 
 
 # ---- SIGINT / SIGTERM: real time, a child process
+def _wait_for_cruise(proc: subprocess.Popen, path: Path, v_mm_s: float, timeout_s: float) -> str | None:
+    """Wait until the running child's trajectory shows |vz| >= ``v_mm_s``; None when it
+    does, else what went wrong (the child ended, or ``timeout_s`` passed)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            return f"the run ended (exit {proc.returncode}) before it was cruising"
+        try:
+            _, rows = read_csv_rows(path, ("tick", "vz_mm_s"))
+        except RecorderError:         # not written yet
+            rows = []
+        if any(abs(float(r["vz_mm_s"])) >= v_mm_s for r in rows[-50:]):
+            return None
+        time.sleep(0.02)
+    return f"not cruising at {v_mm_s:g} mm/s within {timeout_s:g} s"
+
+
 def case_signal(sig: signal.Signals) -> Case:
     def run(ctx: Context, work: Path, row: MatrixRow) -> None:
         out = work / "run"
         scen = _moving_scenario(ctx, work, duration_s=30.0)
-        proc = subprocess.Popen([sys.executable, "-m", "athena_hil", "run", "--sim", "--scenario",
-                                 str(scen), "--out", str(out)],
+        cfg = ctx.write_config(work / "robot.yaml", lambda d: d["watchdog"].update(
+            max_consecutive_overruns=SIGNAL_ROW_OVERRUNS))
+        proc = subprocess.Popen([sys.executable, "-m", "athena_hil", "run", "--sim", "--config",
+                                 str(cfg), "--scenario", str(scen), "--out", str(out)],
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and not (out / "trajectory.csv").exists():
-            time.sleep(0.02)
-        time.sleep(1.0)           # cruising at the top level by now
+        problem = _wait_for_cruise(proc, out / "trajectory.csv", 0.9 * ctx.v_top, 60.0)
+        if problem is not None:
+            row.failures.append(problem)
         proc.send_signal(sig)
         try:
             _, err = proc.communicate(timeout=30)
@@ -1180,7 +1239,8 @@ def case_signal(sig: signal.Signals) -> Case:
         if rec.traj and max(rec.col("vz_mm_s")) < 0.9 * ctx.v_top:
             row.failures.append("the robot was not cruising when the signal came")
     return Case(f"{sig.name} to a real-time run --sim (child process)", sig.name.lower(),
-                "controlled stop (stop_requested), at rest within dt, files complete", run)
+                "controlled stop (stop_requested), at rest within dt, files complete", run,
+                outcome=outcome_mod.OPERATOR_STOP)
 
 
 def all_cases(ctx: Context) -> list[Case]:
@@ -1198,7 +1258,7 @@ def all_cases(ctx: Context) -> list[Case]:
 # --------------------------------------------------------------------------- running
 def run_case(ctx: Context, case: Case, workdir: Path) -> MatrixRow:
     """Run one case in its own directory; an exception is a failed row, not a crash."""
-    row = MatrixRow(case.fault, case.kind, case.expected)
+    row = MatrixRow(case.fault, case.kind, case.expected, case.outcome)
     workdir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     try:
@@ -1236,15 +1296,16 @@ def _slug(text: str) -> str:
 
 # --------------------------------------------------------------------------- output
 COLUMNS = ("fault", "expected reaction", "observed reaction", "time to standstill",
-           "max \\|a\\| mm/s2", "records lost", "passed")
+           "max \\|a\\| mm/s2", "records lost", "exit (outcome)", "passed")
 
 
 def format_table(rows: Sequence[MatrixRow]) -> str:
     """A plain-text (Markdown) table of the rows, then the failures of failed rows."""
     def cells(r: MatrixRow) -> list[str]:
         acc = "-" if r.max_abs_accel_mm_s2 is None else f"{r.max_abs_accel_mm_s2:.1f}"
+        exit_text = "-" if r.exit_code is None else f"{r.exit_code} ({r.outcome or 'no summary'})"
         return [r.fault, r.expected, r.observed, _fmt_s(r.standstill_s), acc, str(r.records_lost),
-                "yes" if r.passed else "NO"]
+                exit_text, "yes" if r.passed else "NO"]
     lines = ["| # | " + " | ".join(COLUMNS) + " |", "|---" * (len(COLUMNS) + 1) + "|"]
     for i, r in enumerate(rows, 1):
         lines.append(f"| {i} | " + " | ".join(c.replace("|", "\\|") for c in cells(r)) + " |")
