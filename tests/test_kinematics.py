@@ -615,14 +615,18 @@ def test_no_nan_at_the_last_float_before_a_boundary(name, tip_of, inside, outsid
 
 @FAST
 @given(rcm_near_x0, st.tuples(*[st.floats(-20.0, 20.0)] * 3))
-def test_margin_values_are_the_margins_on_both_paths(rcm, other):
-    """The watchdog's tuple path equals margins() bit for bit: for the tip of the last
-    joint_state call (reused closed form) and for any other tip (fresh evaluation)."""
+def test_margin_values_are_the_margins_whatever_joint_state_computed_last(rcm, other):
+    """The watchdog's tuple path equals margins() bit for bit, and is a function of the tip
+    alone: the same values after a joint_state call at that tip, at another tip, or none."""
     tip = [float(c) for c in tip_ref(*rcm)]
-    try:
-        KIN.joint_state(*tip, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-    except UnreachableError:
-        pass
-    assert KIN.margin_values(*tip) == tuple(KIN.margins(tip).values())
-    elsewhere = [c + d for c, d in zip(tip, other)]
-    assert KIN.margin_values(*elsewhere) == tuple(KIN.margins(elsewhere).values())
+    elsewhere = [c + d for c, d in zip(tip, other, strict=True)]
+    fresh = Kinematics.from_config(CFG)
+    expected = tuple(KIN.margins(tip).values())
+    assert fresh.margin_values(*tip) == expected
+    for last in (tip, elsewhere):
+        try:
+            fresh.joint_state(*last, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        except UnreachableError:
+            pass
+        assert fresh.margin_values(*tip) == expected
+        assert fresh.margin_values(*elsewhere) == tuple(KIN.margins(elsewhere).values())

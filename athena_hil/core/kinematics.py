@@ -484,7 +484,6 @@ class Kinematics:
                           float(kin.s1), float(kin.s3), 0.0 if kin.s3 == 1 else math.pi,
                           g.l1_mm ** 2, g.l3_mm ** 2, 2.0 * g.l2_mm, 4.0 * g.l2_mm ** 2,
                           kin.q3_row_length_mm)
-        self._last_pose: _Pose | None = None     # joint_state's last closed form (margin_values)
 
     @classmethod
     def from_config(cls, cfg: RobotConfig) -> "Kinematics":
@@ -568,7 +567,6 @@ class Kinematics:
         s = self._pose(x_mm, y_mm, z_mm)
         if s is None:
             raise self._unreachable((x_mm, y_mm, z_mm))
-        self._last_pose = s
         dq1, dq2, dq3, ddq1, ddq2, ddq3 = _jet(p, s, vx, vy, vz, ax, ay, az)
         det = _det_a(p, s)
         # One check covers NaN/inf input and overflow within float precision of a boundary.
@@ -603,11 +601,7 @@ class Kinematics:
 
     def margin_values(self, x_mm: float, y_mm: float, z_mm: float) -> tuple[float, ...]:
         """The values of :meth:`margins` in MARGIN_NAMES order for a finite float tip (the
-        watchdog's per-cycle path: no dict).  The tip of the last :meth:`joint_state` call
-        reuses that call's closed form (the same stage values, so the same margins)."""
-        s = self._last_pose
-        if s is not None and s.x == x_mm and s.y == y_mm and s.z == z_mm:
-            return _margin_values(self._p, s.l, s.c, abs(s.h), s.D)
+        watchdog's per-cycle path: no dict), bit for bit; a function of the tip alone."""
         return self._margins(x_mm, y_mm, z_mm)
 
     def diagnose(self, tip_mm) -> Reachability:
