@@ -51,12 +51,32 @@ from canopen.sdo import SdoAbortedError, SdoCommunicationError
 from .base import AxisFeedback, DriveError, DriveEvent, DriveEventKind, Drives, SetpointRefused
 from .busload import config_feedback_divisor, master_heartbeat_every
 from .configuration import MODE_CHECK, SdoWrite, sdo_configuration
-from .constants import (CAN_ERR_BUSOFF, COB_EMCY, COB_HEARTBEAT, COB_RPDO1, COB_RPDO2, COB_SYNC,
-                        COB_TPDO1, COB_TPDO2, DEVICE_TYPE_CIA402_SERVO, EDS_PATH, NMT_OPERATIONAL,
-                        OD_DEVICE_TYPE)
+from .constants import (
+    CAN_ERR_BUSOFF,
+    COB_EMCY,
+    COB_HEARTBEAT,
+    COB_RPDO1,
+    COB_RPDO2,
+    COB_SYNC,
+    COB_TPDO1,
+    COB_TPDO2,
+    DEVICE_TYPE_CIA402_SERVO,
+    EDS_PATH,
+    NMT_OPERATIONAL,
+    OD_DEVICE_TYPE,
+)
 from .monitor import DriveMonitor
-from .states import (CW_DISABLE_VOLTAGE, CW_ENABLE_OPERATION, CW_QUICK_STOP, CW_SHUTDOWN,
-                     EXPECTED_AFTER, PowerState, describe_statusword, enable_step, power_state)
+from .states import (
+    CW_DISABLE_VOLTAGE,
+    CW_ENABLE_OPERATION,
+    CW_QUICK_STOP,
+    CW_SHUTDOWN,
+    EXPECTED_AFTER,
+    PowerState,
+    describe_statusword,
+    enable_step,
+    power_state,
+)
 from .units import axis_scales
 
 logger = logging.getLogger(__name__)

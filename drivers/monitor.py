@@ -14,8 +14,7 @@ from dataclasses import dataclass
 from typing import Sequence
 
 from .base import AxisFeedback, DriveEvent, DriveEventKind
-from .constants import (EMCY_FOLLOWING_ERROR, EMCY_NO_ERROR_MASK, NMT_OPERATIONAL,
-                        NMT_STATE_NAMES)
+from .constants import EMCY_FOLLOWING_ERROR, EMCY_NO_ERROR_MASK, NMT_OPERATIONAL, NMT_STATE_NAMES
 from .states import SW_FAULT, SW_FOLLOWING_ERROR, PowerState, describe_statusword, power_state
 from .units import AxisScale
 

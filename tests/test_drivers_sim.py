@@ -44,7 +44,7 @@ def system(request):
 
 def ramp(k, v=(20.0, -10.0, 0.2, 0.3), t_s=0.01):
     """A smooth-enough test trajectory: constant joint velocities v (axis units/s) from Q0."""
-    return tuple(q + vi * k * t_s for q, vi in zip(Q0, v))
+    return tuple(q + vi * k * t_s for q, vi in zip(Q0, v, strict=True))
 
 
 def run(drives, ticks, q_of=ramp, start=1):
@@ -68,7 +68,10 @@ def test_sdo_configuration_reads_back_over_an_independent_client(system):
     with handle.sdo_client() as client:
         for i, node_id in enumerate(NODES):
             node = client(node_id)
-            r = lambda idx, sub=None: (node.sdo[idx] if sub is None else node.sdo[idx][sub]).raw
+
+            def r(idx, sub=None, node=node):
+                return (node.sdo[idx] if sub is None else node.sdo[idx][sub]).raw
+
             assert r(0x6060) == 8 and r(0x6061) == 8                # CSP
             assert (r(0x60C2, 1), r(0x60C2, 2)) == (10, -3)         # 10 x 10^-3 s = t_s
             assert r(0x6065) == round(WINDOW[i] * CPU[i])           # window in counts
@@ -95,19 +98,22 @@ def test_can_log_shows_the_whole_sequence(system, tmp_path):
 
     for node in NODES:
         # SDO write of 0x6060 = 8 (expedited, 1 byte) before NMT start of that node.
-        sdo = index_of(lambda c, d: c == 0x600 + node and d[:4] == b"\x2F\x60\x60\x00" and d[4] == 8)
-        start = index_of(lambda c, d: c == 0 and d == bytes([0x01, node]))
+        sdo = index_of(lambda c, d, node=node: c == 0x600 + node and d[:4] == b"\x2F\x60\x60\x00"
+                       and d[4] == 8)
+        start = index_of(lambda c, d, node=node: c == 0 and d == bytes([0x01, node]))
         assert sdo < start
         # Then controlwords 0x06, 0x07, 0x0F in that order in its RPDO1s.
         pos = start
         for cw in (0x06, 0x07, 0x0F):
-            pos = index_of(lambda c, d: c == 0x200 + node and struct.unpack_from("<H", d)[0] == cw, pos)
+            pos = index_of(lambda c, d, node=node, cw=cw: c == 0x200 + node
+                           and struct.unpack_from("<H", d)[0] == cw, pos)
     # The 20 cycles of write() (the last SYNC is close()'s disable): before each SYNC
     # exactly one RPDO1 per drive, whose target is the setpoint of that tick in counts.
     syncs = [i for i, (c, _) in enumerate(frames) if c == 0x080]
     cycles = syncs[-22:]
     controlwords = [0x0F] * 20 + [0x06]
-    for prev, this, q, cw_expected in zip(cycles[:-1], cycles[1:], sent + [sent[-1]], controlwords):
+    for prev, this, q, cw_expected in zip(cycles[:-1], cycles[1:], sent + [sent[-1]], controlwords,
+                                          strict=True):
         rpdos = [frames[i] for i in range(prev + 1, this) if 0x200 < frames[i][0] < 0x280]
         assert sorted(c for c, _ in rpdos) == [0x200 + n for n in NODES]
         for c, d in rpdos:
@@ -128,7 +134,7 @@ def test_setpoints_followed_within_the_window(system):
                 assert f.operation_enabled and f.age_ticks == 0
                 worst[i] = max(worst[i], abs(f.position - ramp(k - 1)[i]))
         drives.write(k, ramp(k))
-    assert all(w < win for w, win in zip(worst, WINDOW))
+    assert all(w < win for w, win in zip(worst, WINDOW, strict=True))
     assert worst[0] > 0      # the motor model lags: the check is not vacuous
     hold = ramp(150)
     for k in range(151, 201):

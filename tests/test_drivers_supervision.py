@@ -16,7 +16,7 @@ import uuid
 import can
 import pytest
 
-from athena_hil.config import ConfigError, DEFAULT_CONFIG_PATH, load_config, load_yaml_file, parse_config
+from athena_hil.config import DEFAULT_CONFIG_PATH, ConfigError, load_config, load_yaml_file, parse_config
 from athena_hil.drivers.base import DriveEventKind
 from athena_hil.drivers.master import CiA402Drives
 from athena_hil.drivers.simsystem import start_simulated_system
@@ -97,7 +97,7 @@ def stepped_system():
 
 
 def ramp(k, v=(20.0, -10.0, 0.2, 0.3)):
-    return tuple(q + vi * k * T_S for q, vi in zip(Q0, v))
+    return tuple(q + vi * k * T_S for q, vi in zip(Q0, v, strict=True))
 
 
 # --------------------------------------------------------------------------- configuration

@@ -5,17 +5,24 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, strategies as st
+from hypothesis import given
+from hypothesis import strategies as st
 
 from athena_hil.config import ConfigError, load_config
 from athena_hil.drivers.base import DriveError, DriveEventKind, SetpointRefused
 from athena_hil.drivers.busload import bus_load, config_bus_load, feedback_divisor, frame_bits_worst_case
-from athena_hil.drivers.configuration import interpolation_period_encoding
-from athena_hil.drivers.configuration import sdo_configuration
+from athena_hil.drivers.configuration import interpolation_period_encoding, sdo_configuration
 from athena_hil.drivers.constants import STARTUP_OBJECTS
-from athena_hil.drivers.faults import (BUS_FAULT_KINDS, FAULT_KINDS, FaultSpec, FaultSpecError,
-                                       fault_time_warning, format_fault, parse_fault,
-                                       parse_fault_for_config)
+from athena_hil.drivers.faults import (
+    BUS_FAULT_KINDS,
+    FAULT_KINDS,
+    FaultSpec,
+    FaultSpecError,
+    fault_time_warning,
+    format_fault,
+    parse_fault,
+    parse_fault_for_config,
+)
 from athena_hil.drivers.ideal import IdealDrives
 from athena_hil.drivers.states import PowerState, power_state
 from athena_hil.drivers.units import INT32_MAX, INT32_MIN, AxisScale
@@ -134,7 +141,7 @@ def test_issue_example_8_byte_pdos_at_1ms_do_not_fit():
 
 
 def test_config_refuses_overloaded_bus_on_load():
-    from athena_hil.config import load_yaml_file, parse_config, DEFAULT_CONFIG_PATH
+    from athena_hil.config import DEFAULT_CONFIG_PATH, load_yaml_file, parse_config
     data = load_yaml_file(DEFAULT_CONFIG_PATH)
     data["bus"]["bitrate"] = 100_000       # 10 % at 1 Mbit/s -> 100 % at 100 kbit/s
     with pytest.raises(ConfigError, match="key 'bus.bitrate'"):
