@@ -383,6 +383,29 @@ def _cmd_stats(args: argparse.Namespace) -> int:
         raise UserError(str(exc)) from None
 
 
+# --------------------------------------------------------------------------- plot
+def _add_plot(sub: argparse._SubParsersAction) -> None:
+    from athena_hil.analysis import plot
+
+    p = sub.add_parser(
+        "plot", help="draw a recorded run: tip path with limits, joints, rates, det(A), events",
+        description="One figure of a run directory: the tip path in three projections with the "
+                    "workspace limits and slowdown zones, joint positions against their limits, "
+                    "velocities and accelerations, det(A), the watchdog state and events on the "
+                    "time axis. Needs matplotlib (pip install 'athena-hil[plot]').")
+    plot.add_arguments(p)
+    p.set_defaults(func=_cmd_plot)
+
+
+def _cmd_plot(args: argparse.Namespace) -> int:
+    from athena_hil.analysis.plot import PlotError, run_plot
+
+    try:
+        return run_plot(args)
+    except PlotError as exc:
+        raise UserError(str(exc)) from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="athena-hil",
@@ -399,7 +422,8 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-_SUBCOMMANDS = [_add_check_config, _add_ik, _add_fk, _add_run, _add_sim_drives, _add_stats]
+_SUBCOMMANDS = [_add_check_config, _add_ik, _add_fk, _add_run, _add_sim_drives, _add_stats,
+                _add_plot]
 
 
 class _PipeGuard(io.TextIOBase):
