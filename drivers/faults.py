@@ -22,7 +22,14 @@ FOREIGN_NODE_DEFAULT = 0x7F
 
 
 class FaultSpecError(ValueError):
-    """A fault spec that cannot be injected; the message says what was found and what was expected."""
+    """A fault spec that cannot be injected.  The message, ``"<subject>: <problem>"``, is one
+    line; ``subject`` names the spec (e.g. ``fault 'emcy@1.0:9'``) and ``problem`` says what
+    was found and what was expected, for a caller that names the spec itself."""
+
+    def __init__(self, subject: str, problem: str):
+        super().__init__(f"{subject}: {problem}")
+        self.subject = subject
+        self.problem = problem
 
 
 @dataclass(frozen=True, slots=True)
@@ -151,7 +158,7 @@ class FaultSpec:
     def __post_init__(self):
         problem = _spec_problem(self.kind, self.at_tick, self.node_id, self.param)
         if problem is not None:
-            raise FaultSpecError(f"fault {self.kind}: {problem}")
+            raise FaultSpecError(f"fault {self.kind}", problem)
 
     @property
     def value(self) -> int | None:
@@ -178,9 +185,9 @@ def parse_fault(text: str, t_s: float, node_ids: Iterable[int] | None = None, *,
     kind, at, rest = head.partition("@")
     kind = kind.strip()
     if not at:
-        raise FaultSpecError(f"{where}: expected KIND@TIME[:NODE][=PARAM], e.g. emcy@1.5:3")
+        raise FaultSpecError(where, "expected KIND@TIME[:NODE][=PARAM], e.g. emcy@1.5:3")
     if kind not in FAULT_KINDS:
-        raise FaultSpecError(f"{where}: unknown kind {kind!r}; known kinds: {', '.join(FAULT_KINDS)}")
+        raise FaultSpecError(where, f"unknown kind {kind!r}; known kinds: {', '.join(FAULT_KINDS)}")
     time_text, colon, node_text = rest.partition(":")
     tick = _parse_tick(where, time_text.strip(), t_s)
     known = None if node_ids is None else sorted(node_ids)
@@ -191,7 +198,7 @@ def parse_fault(text: str, t_s: float, node_ids: Iterable[int] | None = None, *,
         problem = _foreign_node_problem(DEFAULT_PARAMS[kind] if param is None else param,
                                         known, master_node_id)
     if problem is not None:
-        raise FaultSpecError(f"{where}: {problem}")
+        raise FaultSpecError(where, problem)
     return FaultSpec(kind, tick, node, param)
 
 
@@ -206,35 +213,35 @@ def _parse_tick(where: str, time_text: str, t_s: float) -> int:
     try:
         time_s = float(time_text)
     except ValueError:
-        raise FaultSpecError(f"{where}: time {time_text!r} is not a number of seconds") from None
+        raise FaultSpecError(where, f"time {time_text!r} is not a number of seconds") from None
     if not math.isfinite(time_s) or time_s < 0:
-        raise FaultSpecError(f"{where}: time {time_text!r}, expected a finite time >= 0 s")
+        raise FaultSpecError(where, f"time {time_text!r}, expected a finite time >= 0 s")
     ratio = time_s / t_s
     tick = round(ratio)
     if abs(ratio - tick) > 1e-6 * max(1.0, ratio):
-        raise FaultSpecError(f"{where}: time {time_s:g} s is not a multiple of t_s = {t_s:g} s")
+        raise FaultSpecError(where, f"time {time_s:g} s is not a multiple of t_s = {t_s:g} s")
     return tick
 
 
 def _parse_node(where: str, node_text: str, known: list[int] | None) -> int:
     if not node_text:
-        raise FaultSpecError(f"{where}: no node after ':', expected a node id")
+        raise FaultSpecError(where, "no node after ':', expected a node id")
     try:
         node = int(node_text, 0)
     except ValueError:
-        raise FaultSpecError(f"{where}: node {node_text!r} is not an integer") from None
+        raise FaultSpecError(where, f"node {node_text!r} is not an integer") from None
     if known is not None and node not in known:
-        raise FaultSpecError(f"{where}: node {node} is not a configured drive (nodes: {known})")
+        raise FaultSpecError(where, f"node {node} is not a configured drive (nodes: {known})")
     return node
 
 
 def _parse_param(where: str, param_text: str) -> int:
     if not param_text:
-        raise FaultSpecError(f"{where}: no parameter after '=', expected a whole number")
+        raise FaultSpecError(where, "no parameter after '=', expected a whole number")
     try:
         return int(param_text, 0)
     except ValueError:
-        raise FaultSpecError(f"{where}: parameter {param_text!r} is not a whole number "
+        raise FaultSpecError(where, f"parameter {param_text!r} is not a whole number "
                              "(decimal, or hex as 0x...)") from None
 
 

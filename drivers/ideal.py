@@ -20,7 +20,7 @@ from typing import Iterable, Sequence
 from .base import AxisFeedback, DriveError, DriveEvent, DriveEventKind, Drives, SetpointRefused
 from .busload import config_feedback_divisor, master_heartbeat_every
 from .constants import EMCY_POSITION_LIMIT, ERROR_REGISTER_GENERIC, NMT_OPERATIONAL
-from .faults import FaultSpec, FaultSpecError
+from .faults import FaultSpec, FaultSpecError, format_fault
 from .monitor import DriveMonitor
 from .states import REPORTED_STATUSWORD, PowerState
 from .units import axis_scales
@@ -50,7 +50,8 @@ class IdealDrives(Drives):
         self.pending = list(faults)
         for f in self.pending:
             if f.kind not in _SUPPORTED:
-                raise FaultSpecError(f"fault {f.kind} is not modelled by IdealDrives (supported: "
+                raise FaultSpecError(f"fault {format_fault(f, self.t_s)}",
+                                     f"{f.kind} is not modelled by IdealDrives (supported: "
                                      f"{', '.join(_SUPPORTED)}); use the simulator (--sim)")
         self.silent_feedback = [False] * len(self.scales)
         self.silent_heartbeat = [False] * len(self.scales)

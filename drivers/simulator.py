@@ -103,7 +103,7 @@ from .constants import (
     PDO_MAPPING_OFFSET,
     PDO_TRANSMISSION_TYPE,
 )
-from .faults import FaultSpec, FaultSpecError
+from .faults import FaultSpec, FaultSpecError, format_fault
 from .states import (
     CW_BIT_ENABLE_OPERATION,
     CW_BIT_ENABLE_VOLTAGE,
@@ -632,17 +632,18 @@ class DriveSimulator:
     def inject(self, spec: FaultSpec) -> None:
         """Schedule a fault (applied at the first SYNC whose tick is >= spec.at_tick;
         ``sdo_refuse`` applies at once, to configuration writes)."""
+        subject = f"fault {format_fault(spec, self.t_s)}"
         if spec.node_id is not None and spec.node_id not in self._by_node:
-            raise FaultSpecError(f"fault {spec.kind}: node {spec.node_id} is not a simulated "
-                                 f"drive (nodes: {sorted(self._by_node)})")
+            raise FaultSpecError(subject, f"node {spec.node_id} is not a simulated drive "
+                                          f"(nodes: {sorted(self._by_node)})")
         if spec.kind in MASTER_BUS_FAULTS and self.master_bus is None:
-            raise FaultSpecError(f"fault {spec.kind} acts on the master's CAN adapter: only with "
-                                 "the in-process simulator of athena-hil run --sim")
+            raise FaultSpecError(subject, f"{spec.kind} acts on the master's CAN adapter: only "
+                                          "with the in-process simulator of athena-hil run --sim")
         master = self.cfg.drives.master_node_id
         if spec.kind == "foreign_frames" and spec.value in (*self._by_node, master):
-            raise FaultSpecError(f"fault foreign_frames: node {spec.value!r}, expected a node id "
-                                 f"in 1..127 that is neither a drive (drives: "
-                                 f"{sorted(self._by_node)}) nor the master ({master})")
+            raise FaultSpecError(subject, f"foreign node {spec.value}, expected a node id in "
+                                          f"1..127 that is neither a drive (drives: "
+                                          f"{sorted(self._by_node)}) nor the master ({master})")
         if spec.kind == "sdo_refuse":
             for d in self.drives:
                 if spec.applies_to(d.node_id):

@@ -13,8 +13,9 @@ import pytest
 
 from athena_hil.config import load_config
 from athena_hil.drivers.base import DriveError, DriveEventKind, SetpointRefused
-from athena_hil.drivers.faults import FaultSpec
+from athena_hil.drivers.faults import FaultSpec, FaultSpecError, format_fault
 from athena_hil.drivers.simsystem import start_simulated_system
+from athena_hil.drivers.simulator import DriveSimulator
 from athena_hil.drivers.states import PowerState, power_state
 
 CFG = load_config()                       # 100 Hz, feedback every SYNC, heartbeat 0.1 s
@@ -233,6 +234,25 @@ def test_sdo_refusal_names_node_and_object(system):
     with pytest.raises(DriveError, match=r"node 3 \(q3\): SDO write 0x6065 following error window.*"
                                          r"abort 0x08000020"):
         drives.configure()
+
+
+@pytest.mark.parametrize("spec,problem", [
+    (FaultSpec("emcy", 5, 9), r"node 9 is not a simulated drive \(nodes: \[1, 2, 3, 4\]\)"),
+    (FaultSpec("foreign_frames", 5, None, CFG.drives.master_node_id),
+     r"foreign node 126, expected a node id in 1\.\.127 that is neither a drive"),
+    (FaultSpec("foreign_frames", 5, None, 2), "foreign node 2, expected"),
+    (FaultSpec("send_error", 5), "send_error acts on the master's CAN adapter"),
+])
+def test_simulator_refuses_a_fault_it_cannot_inject(spec, problem):
+    bus = can.Bus(interface="virtual", channel="refuse-test")
+    try:
+        sim = DriveSimulator(CFG, bus)     # no master adapter: a bus fault has nothing to act on
+        with pytest.raises(FaultSpecError, match=problem) as err:
+            sim.inject(spec)
+        assert err.value.subject == f"fault {format_fault(spec, CFG.timing.setpoint_period_s)}"
+        assert sim.pending_faults == []
+    finally:
+        bus.shutdown()
 
 
 def test_enable_refuses_a_faulted_drive_unless_asked_to_reset(system):

@@ -233,8 +233,13 @@ def test_parse_fault_errors_are_specific_and_one_line(text, match):
     assert message.startswith(f"fault {text!r}: ")
 
 
-def test_fault_spec_error_is_a_value_error():
+def test_fault_spec_error_is_a_value_error_with_its_subject_and_problem():
     assert issubclass(FaultSpecError, ValueError)
+    with pytest.raises(FaultSpecError) as err:
+        parse_fault("emcy@1.0:9", 0.01, NODES)
+    assert err.value.subject == "fault 'emcy@1.0:9'"
+    assert err.value.problem == "node 9 is not a configured drive (nodes: [1, 2, 3, 4])"
+    assert str(err.value) == f"{err.value.subject}: {err.value.problem}"
 
 
 @pytest.mark.parametrize("kind,node,param,match", [
@@ -300,7 +305,7 @@ def test_fault_time_warning_after_the_end_of_the_run():
 
 
 def test_ideal_drives_refuse_a_fault_they_do_not_model():
-    with pytest.raises(FaultSpecError, match="fault tpdo_delay is not modelled by IdealDrives"):
+    with pytest.raises(FaultSpecError, match="fault tpdo_delay@0.05:1=3: tpdo_delay is not modelled by IdealDrives"):
         IdealDrives(CFG, faults=[FaultSpec("tpdo_delay", 5, 1, 3)])
 
 
