@@ -555,6 +555,20 @@ def test_newton_is_only_a_refinement():
         assert np.max(np.abs(kin.fk(KIN.ik(tip)) - tip)) <= 1e-9
 
 
+def test_newton_refines_a_tip_that_is_off_and_keeps_to_its_iteration_bound():
+    """The refinement on its own: tips 1e-4 mm off (residual far above rounding) come back."""
+    from athena_hil.core.kinematics import _fk_refine
+
+    tips = np.array([X0, [131.753, 137.296, -125.318]])
+    q = KIN.ik(tips)
+    off = tips + 1e-4
+    residual = np.max(np.abs(KIN.ik(off) - q) * [1.0, 1.0, KIN.config.q3_row_length_mm], axis=1)
+    back, res, iterations = _fk_refine(KIN._p, q, off, residual, 50, 1e-10)
+    assert np.max(np.abs(back - tips)) <= 1e-9 and np.all(res < 1e-9) and 2 <= iterations <= 6
+    _, res_one, one = _fk_refine(KIN._p, q, off, residual, 1, 1e-10)
+    assert one == 1 and np.all(res_one < residual)
+
+
 def test_the_start_tip_only_chooses_between_two_tips():
     two = KIN.ik([126.0, 56.0, 136.0])
     with pytest.raises(FKError, match="start tip") as err:

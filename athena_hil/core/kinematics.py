@@ -65,6 +65,10 @@ UNDEFINED_MARGIN = -math.inf
 # the working mode s3 misses q3 by far more (2 asin(D / 2 l2) - pi), except within
 # float precision of the E3 boundary, where both branches meet.
 FK_MAX_RESIDUAL_MM = 1e-6
+# Newton refines a solved tip only if its joint residual is above this: at rounding level a
+# step moves the tip by A^-1 times rounding noise and cannot make it better (next to a
+# det(A) = 0 surface it makes it worse).
+FK_REFINE_ABOVE_MM = 1e-12
 
 #: Why forward kinematics finds no tip: condition name -> text (FKError.failing).
 FK_CONDITIONS: dict[str, str] = {
@@ -409,10 +413,11 @@ def _fk_residual(p: _Params, q_tip: np.ndarray, q: np.ndarray) -> np.ndarray:
 
 def _fk_refine(p: _Params, q: np.ndarray, tip: np.ndarray, residual: np.ndarray,
                max_iterations: int, tolerance_mm: float) -> tuple[np.ndarray, np.ndarray, int]:
-    """Newton steps J dX = IKM(X) - q from the solved tips, each kept only if it lowers the
-    residual and stays reachable; until the steps are <= tolerance_mm or nothing improves.
-    Returns the tips, their residuals and the iterations run."""
-    active = np.isfinite(residual)
+    """Newton steps J dX = IKM(X) - q from the solved tips whose residual is above
+    FK_REFINE_ABOVE_MM, each kept only if it lowers the residual and stays reachable; until
+    the steps are <= tolerance_mm or nothing improves.  Returns the tips, their residuals
+    and the iterations run."""
+    active = np.isfinite(residual) & (residual > FK_REFINE_ABOVE_MM)
     it = 0
     while active.any() and it < max_iterations:
         it += 1
