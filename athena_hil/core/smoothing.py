@@ -100,9 +100,9 @@ class TransitionPlan(NamedTuple):
     """A planned transition, relative to its start (t = 0, p = 0).
 
     Times in seconds, the shape in the axis's units (mm or rad).  ``pieces``: the
-    non-empty pieces in time order.  A NamedTuple, not a frozen dataclass: the watchdog
-    plans about three transitions a tick, and a frozen dataclass of these 14 fields
-    costs ~1 us more to build (measured 0.4 against 1.5 us).
+    non-empty pieces in time order.  A NamedTuple rather than a frozen dataclass: it builds
+    in 0.4 us against 1.5 us for these 14 fields, once per replanning axis and watchdog
+    stop check, and about a thousand times when a watchdog is built.
     """
     v_start: float
     a_start: float
@@ -250,8 +250,8 @@ def plan_transition(v0: float, a0: float, v_target: float, a_lim: float,
             continue
         jerk = (a_end - a) / dur
         pieces.append(PlanPiece(t, t + dur, dp, v, a, jerk))
-        # PlanPiece.state_after(dur), written out: 1.2 us less per plan (3.8 against 2.6 us),
-        # and a replan tick plans once per moving axis and once per watchdog stop check.
+        # The piece's state_after(dur), written out: 0.9 us less per plan (2.9 against 3.8 us),
+        # 2.7 us on a tick where all three axes replan.
         dp += dur * (v + dur * (0.5 * a + dur * jerk / 6.0))
         v += dur * (a + 0.5 * jerk * dur)
         a = a_end
@@ -398,8 +398,8 @@ class AxisSmoother:
                 v, a, jerk = piece.v, piece.a, piece.jerk
                 self.a = a + jerk * tau
                 self.v = v + tau * (a + 0.5 * jerk * tau)
-                # (1.0 / 6.0), not PlanPiece.dp_after's / 6.0: the two round differently, and
-                # recorded trajectories replay bit for bit.
+                # tau * jerk * (1.0 / 6.0) rounds differently from PlanPiece.dp_after's
+                # tau * jerk / 6.0; the ticks' positions are this expression, bit for bit.
                 self.p = self._p0 + piece.dp + tau * (v + tau * (0.5 * a + tau * jerk * (1.0 / 6.0)))
                 return AxisState(self.p, self.v, self.a)
             # End of the transition: the target exactly, a = 0, exact end position.
