@@ -18,6 +18,7 @@ import math
 import os
 import re
 import sys
+import textwrap
 
 from athena_hil import config as config_mod
 from athena_hil.config import ConfigError
@@ -80,12 +81,22 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("run", help="run the bridge: --sim for simulated drives on a virtual CAN bus",
                        description="Run the control loop. With --sim: the in-process drive "
                                    "simulator and, by default, the paper-table1 scenario.",
-                       epilog="exit status: " + "; ".join(f"{code} {text}" for code, text in RUN_EXIT_CODES)
-                              + f"; {EXIT_INTERRUPTED} interrupted before the loop ran. summary.json "
-                              "says the outcome (completed, operator_stop, fault_stop, refused), "
-                              "the stop_category and the first_fault.")
+                       epilog=_exit_status_table(
+                           (*RUN_EXIT_CODES, (EXIT_INTERRUPTED, "interrupted by Ctrl-C before the loop began")),
+                           "summary.json says how the run ended: outcome (completed, operator_stop, "
+                           "fault_stop, refused), stop_category and first_fault."),
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
     add_run_arguments(p)
     p.set_defaults(func=_cmd_run)
+
+
+def _exit_status_table(rows, note: str) -> str:
+    """An epilog: one wrapped entry per (exit status, meaning), then ``note``."""
+    lines = ["exit status:"]
+    for code, text in rows:
+        lines.append(textwrap.fill(text, width=79, initial_indent=f"  {code:<4} ",
+                                   subsequent_indent=" " * 7))
+    return "\n".join(lines + ["", textwrap.fill(note, width=79)])
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
@@ -298,7 +309,9 @@ def _add_sim_drives(sub: argparse._SubParsersAction) -> None:
         "sim-drives", help="run the four simulated CiA 402 drives on a CAN bus (e.g. SocketCAN vcan0)",
         description="The virtual-CAN drive simulator as its own process: nodes q1..q4 of the "
                     "config answer SDO, NMT, SYNC and PDOs like the real drives. Runs until "
-                    "Ctrl-C (or --duration-s). Set-up of vcan0: see docs/drives.md.")
+                    "Ctrl-C (or --duration-s). Set-up of vcan0: see docs/drives.md.",
+        epilog=f"exit status: {EXIT_OK} stopped by Ctrl-C or at the end of --duration-s; "
+               f"{EXIT_USAGE_ERROR} bad arguments or config, or the bus cannot be opened")
     p.add_argument("--config", default=str(config_mod.DEFAULT_CONFIG_PATH), help="robot.yaml")
     p.add_argument("--interface", help="python-can interface (default: bus.interface of the config)")
     p.add_argument("--channel", help="CAN channel (default: bus.channel of the config)")

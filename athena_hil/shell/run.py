@@ -25,7 +25,7 @@ import signal
 import sys
 import time
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 from athena_hil import config as config_mod
 from athena_hil.config import RobotConfig
@@ -36,6 +36,10 @@ from athena_hil.shell import outcome as outcome_mod
 from athena_hil.shell.realtime import apply_realtime, restore_gc
 from athena_hil.shell.recorder import Recorder, RecorderError
 from athena_hil.shell.timebase import FixedRateScheduler, MonotonicClock, SteppedClock
+
+if TYPE_CHECKING:
+    from athena_hil.drivers.base import Drives
+    from athena_hil.shell.loop import ControlLoop, RunResult
 
 LOOP_FAULT_KINDS = ("overrun",)
 DEFAULT_RUNS_DIR = Path("runs")
@@ -352,7 +356,7 @@ def _remove_if_empty(path: Path) -> bool:
 @dataclasses.dataclass(frozen=True, slots=True)
 class StartedRun:
     """Input open, drives enabled at ``q_meas``, the bumpless start tip."""
-    drives: object
+    drives: Drives
     close_drives: Callable[[], None]
     q_meas: tuple[float, ...]
     can_log: object | None      # the simulator's can.log writer (frames, frames_lost, error)
@@ -452,8 +456,8 @@ def _leave_refused(out: Path, args, plan: RunPlan, exc: StartRefused) -> StartRe
 class EndedRun:
     """What the loop left: its result, the loop (its mapper's counters), the recorder's
     report and the facts written at the start."""
-    result: object              # shell.loop.RunResult
-    loop: object                # shell.loop.ControlLoop
+    result: RunResult
+    loop: ControlLoop           # its mapper's counters go to the summary
     record_report: dict
     facts: dict
 
