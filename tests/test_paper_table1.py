@@ -220,7 +220,7 @@ def test_figures_of_a_recorded_run_are_titled_by_its_scenario(tmp_path):
     assert cli_main(["run", "--sim", "--fast", "--duration", "0.5", "--out", str(run)]) == 0
     tool = _tool()
     rows, name = tool.read_run(run)
-    assert len(rows) == 51 and rows[0]["tick"] == 0.0
+    assert len(rows) >= 51 and rows[0]["tick"] == 0.0          # 0.5 s, then the controlled stop
     assert "paper-table1" in name
     assert tool.main(["--run", str(run)]) == 0
     for fig in ("fig3_tip.png", "fig4_joints.png"):

@@ -86,8 +86,8 @@ from athena_hil.inputs.scenario import Scenario, ScenarioEvent, load_scenario
 from athena_hil.core.smoothing import STRETCH_JERK_FACTOR, Smoother
 from athena_hil.analysis.stats import summarise
 from athena_hil.shell.timebase import FixedRateScheduler, SteppedClock
-from athena_hil.drivers.cia402 import CiA402Drives
-from athena_hil.drivers.simulator import start_simulated_system
+from athena_hil.drivers.master import CiA402Drives
+from athena_hil.drivers.simsystem import start_simulated_system
 
 STAGES = ("input_us", "poll_us", "command_us", "watchdog_us", "smoothing_us", "kinematics_us",
           "encode_us", "record_us")
