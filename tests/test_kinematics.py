@@ -16,9 +16,18 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from athena_hil.config import Geometry, load_config
-from athena_hil.core.kinematics import (CONDITIONS, FK_CONDITIONS, L_INS_MIN_MM, MARGIN_NAMES,
-                                   UNDEFINED_MARGIN, FKError,
-                                   JointState, Kinematics, NonFiniteInputError, UnreachableError)
+from athena_hil.core.kinematics import (
+    CONDITIONS,
+    FK_CONDITIONS,
+    L_INS_MIN_MM,
+    MARGIN_NAMES,
+    UNDEFINED_MARGIN,
+    FKError,
+    JointState,
+    Kinematics,
+    NonFiniteInputError,
+    UnreachableError,
+)
 
 CFG = load_config()
 G = CFG.geometry

@@ -119,7 +119,8 @@ def test_bad_input_is_one_line_with_exit_2(emcy_run, tmp_path, capsys, case):
     shutil.copytree(emcy_run, run_dir)
     argv, message = {
         "not a run": ([str(tmp_path / "nowhere")], "not a run directory"),
-        "bad suffix": ([str(run_dir), "--out", str(tmp_path / "p.svg")], "expected a file name ending in .png or .html"),
+        "bad suffix": ([str(run_dir), "--out", str(tmp_path / "p.svg")],
+                       "expected a file name ending in .png or .html"),
         "bad config": ([str(run_dir), "--config", str(tmp_path / "no.yaml")], "file not found"),
         "no trajectory": ([str(run_dir)], "trajectory.csv: file not found"),
     }[case]

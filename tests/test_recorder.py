@@ -14,8 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from athena_hil.shell.recorder import (Recorder, RecorderError, StreamSpec, prepare_run_dir,
-                                 read_csv_rows)
+from athena_hil.shell.recorder import Recorder, RecorderError, StreamSpec, prepare_run_dir, read_csv_rows
 
 
 def test_rows_round_trip_bit_exact(tmp_path):

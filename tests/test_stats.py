@@ -3,6 +3,7 @@ give one-line errors (exit 2, no traceback); the CLI, the tool script and --plot
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import subprocess
@@ -12,9 +13,9 @@ from pathlib import Path
 import can
 import pytest
 
-from athena_hil.cli import main as cli
 from athena_hil.analysis import stats as stats_mod
 from athena_hil.analysis.stats import RunRecordError, analyse_run, summarise
+from athena_hil.cli import main as cli
 
 REPO = Path(__file__).resolve().parents[1]
 PERIOD_NS = 10_000_000                       # t_s = 10 ms
@@ -121,7 +122,7 @@ def test_real_time_run_gives_the_known_figures(rt_run, rows):
     assert_record(report["wake_latency_us"],
                   [(r["wake_ns"] - r["deadline_ns"]) / 1e3 for r in rows])
     assert_record(report["compute_us"], [(r["sent_ns"] - r["wake_ns"]) / 1e3 for r in rows])
-    jitter = [(b["wake_ns"] - a["wake_ns"] - PERIOD_NS) / 1e3 for a, b in zip(rows, rows[1:])
+    jitter = [(b["wake_ns"] - a["wake_ns"] - PERIOD_NS) / 1e3 for a, b in itertools.pairwise(rows)
               if b["deadline_ns"] - a["deadline_ns"] == PERIOD_NS]
     assert len(jitter) == N_ROWS - 2
     assert_record(report["period_jitter_us"], jitter)

@@ -198,6 +198,9 @@ def load_summary(path: Path) -> dict:
         raise RunRecordError(f"{path}: not JSON: {exc.msg} at line {exc.lineno}") from None
     if not isinstance(summary, dict):
         raise RunRecordError(f"{path}: not a run summary: expected a JSON object")
+    if summary.get("outcome") == "refused":     # athena_hil.shell.outcome.REFUSED
+        raise RunRecordError(f"{path}: the run's start was refused, it ran no cycle to analyse: "
+                             f"{summary.get('refused', 'no reason recorded')}")
     # A run writes a summary with "ended": false before its first cycle and replaces it
     # when it ends; a killed run keeps the first one, without the counts of the end.
     ended = summary.get("ended", True) is not False
@@ -356,7 +359,7 @@ def _sync_jitter(t: TimingRows, sync_ns: list[int], period_ns: int) -> tuple[lis
 def _new_changes(t: TimingRows) -> list[int]:
     """Row indices of sampled cycles whose input_change_ns is a new change."""
     out, last = [], None
-    for i, (sampled, change) in enumerate(zip(t.input_sampled, t.input_change_ns)):
+    for i, (sampled, change) in enumerate(zip(t.input_sampled, t.input_change_ns, strict=True)):
         if sampled and change >= 0:
             if change != last:
                 out.append(i)
@@ -554,7 +557,7 @@ def plot_histograms(report: TimingReport, path: Path) -> None:
         raise StatsError("--plot needs matplotlib: pip install 'athena-hil[plot]'") from None
     fig = Figure(figsize=(15, 8), layout="constrained")
     axes = fig.subplots(2, 3).ravel()
-    for ax, (name, rec) in zip(axes, report.records.items()):
+    for ax, (name, rec) in zip(axes[:len(report.records)], report.records.items(), strict=True):
         if not rec.measured:
             ax.set_title(RECORDS[name][2])
             ax.text(0.5, 0.5, NOT_MEASURED_STEPPED, ha="center", va="center", transform=ax.transAxes)
