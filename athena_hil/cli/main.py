@@ -12,13 +12,16 @@ has its own codes for a refused start, a fault stop and a recorder failure
 from __future__ import annotations
 
 import argparse
+import contextlib
 import io
 import json
 import math
 import os
 import re
+import signal
 import sys
 import textwrap
+import threading
 
 from athena_hil import config as config_mod
 from athena_hil.config import ConfigError
@@ -309,13 +312,13 @@ def _add_sim_drives(sub: argparse._SubParsersAction) -> None:
         "sim-drives", help="run the four simulated CiA 402 drives on a CAN bus (e.g. SocketCAN vcan0)",
         description="The virtual-CAN drive simulator as its own process: nodes q1..q4 of the "
                     "config answer SDO, NMT, SYNC and PDOs like the real drives. Runs until "
-                    "Ctrl-C (or --duration-s). Set-up of vcan0: see docs/drives.md.",
-        epilog=f"exit status: {EXIT_OK} stopped by Ctrl-C or at the end of --duration-s; "
+                    "Ctrl-C, SIGTERM or the end of --duration-s. Set-up of vcan0: see docs/drives.md.",
+        epilog=f"exit status: {EXIT_OK} stopped by Ctrl-C, SIGTERM or at the end of --duration-s; "
                f"{EXIT_USAGE_ERROR} bad arguments or config, or the bus cannot be opened")
     p.add_argument("--config", default=str(config_mod.DEFAULT_CONFIG_PATH), help="robot.yaml")
-    p.add_argument("--interface", help="python-can interface (default: bus.interface of the config)")
-    p.add_argument("--channel", help="CAN channel (default: bus.channel of the config)")
-    p.add_argument("--bitrate", type=int, help="bit/s (default: bus.bitrate of the config)")
+    p.add_argument("-i", "--interface", help="python-can interface (default: bus.interface of the config)")
+    p.add_argument("-c", "--channel", help="CAN channel (default: bus.channel of the config)")
+    p.add_argument("-b", "--bitrate", type=int, help="bit/s (default: bus.bitrate of the config)")
     p.add_argument("--rate-hz", type=_finite_float, help="setpoint rate for fault times (default: config)")
     p.add_argument("--fault", action="append", default=[], metavar="KIND@TIME[:NODE][=PARAM]",
                    help="inject a fault; TIME counts from the first SYNC (repeatable)")
@@ -345,16 +348,32 @@ def _cmd_sim_drives(args: argparse.Namespace) -> int:
     channel = args.channel or cfg.bus.channel
     print(f"athena-hil sim-drives: nodes {nodes} on {interface} {channel}; Ctrl-C stops",
           file=sys.stderr)
-    try:
-        sim = run_simulator(cfg, interface=interface, channel=channel,
-                            bitrate=args.bitrate or cfg.bus.bitrate, faults=faults,
-                            initial_q=args.initial_q, duration_s=args.duration_s)
-    except KeyboardInterrupt:
-        return 0
-    except (can.CanError, OSError, ValueError, ImportError) as exc:
-        raise UserError(f"cannot run the simulator on {interface} {channel}: {exc}") from None
+    stop = threading.Event()
+    with _stop_on_sigterm(stop):
+        try:
+            sim = run_simulator(cfg, interface=interface, channel=channel,
+                                bitrate=args.bitrate or cfg.bus.bitrate, faults=faults,
+                                initial_q=args.initial_q, duration_s=args.duration_s, stop=stop)
+        except KeyboardInterrupt:
+            return 0
+        except (can.CanError, OSError, ValueError, ImportError) as exc:
+            raise UserError(f"cannot run the simulator on {interface} {channel}: {exc}") from None
     print(f"athena-hil sim-drives: {sim.sync_count} SYNCs served", file=sys.stderr)
     return 0
+
+
+@contextlib.contextmanager
+def _stop_on_sigterm(stop: threading.Event):
+    """SIGTERM sets ``stop`` while the context is open (the simulator then ends as on Ctrl-C,
+    bus closed); only on the main thread, where Python lets a handler be installed."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, lambda _signum, _frame: stop.set())
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _check_sim_drives_arguments(args: argparse.Namespace, cfg) -> None:
