@@ -31,9 +31,16 @@ from athena_hil.core.smoothing import Smoother
 from athena_hil.core.watchdog.boundaries import DET_CLEARANCE_FRACTION, GRADIENT_REFRESH_MM, Boundaries
 from athena_hil.core.watchdog.shaping import CREEP_FRACTION, JOINT_SPEED_FRACTION, Limit, Shaper
 from athena_hil.core.watchdog.stop_predictor import StopPredictor, stop_reach
-from athena_hil.core.watchdog.supervision import (DRIVE_REACTIONS, LATCHED, StopKind, Supervision,
-                                                  WatchdogEvent, WatchdogState, drive_reaction,
-                                                  non_finite_fields)
+from athena_hil.core.watchdog.supervision import (
+    DRIVE_REACTIONS,
+    LATCHED,
+    StopKind,
+    Supervision,
+    WatchdogEvent,
+    WatchdogState,
+    drive_reaction,
+    non_finite_fields,
+)
 from athena_hil.drivers.base import DriveEvent
 
 __all__ = ["Watchdog", "WatchdogState", "StopKind", "WatchdogEvent", "TargetDecision", "JointDecision",
@@ -185,8 +192,12 @@ class Watchdog:
         if sup.state is WatchdogState.STOPPING:
             sup.follow_stop(tick, smoother.at_rest)
         shaper = self._shaper
-        if (sup.state in LATCHED or (input_stale and sup.pause_for_stale_input(tick))
-                or (sup.state is WatchdogState.PAUSED and sup.resume_on_neutral(tick, not any(c)))):
+        if sup.state in LATCHED:
+            return self._decision(shaper.zero_targets(), 0.0)
+        if input_stale:
+            sup.pause_for_stale_input(tick)
+            return self._decision(shaper.zero_targets(), 0.0)
+        if sup.state is WatchdogState.PAUSED and sup.still_paused(tick, command_is_neutral=not any(c)):
             return self._decision(shaper.zero_targets(), 0.0)
 
         T = list(c)
@@ -217,10 +228,10 @@ class Watchdog:
         sup = self._sup
         ax, ay, az = smoother.axes
         q4 = smoother.q4
-        state = (ax.p, ay.p, az.p, ax.v, ay.v, az.v, ax.a, ay.a, az.a, q4.p, q4.v, q4.a)
+        values = (ax.p, ay.p, az.p, ax.v, ay.v, az.v, ax.a, ay.a, az.a, q4.p, q4.v, q4.a)
         # The sum is finite when every value is; the fields are named only when it is not.
-        if not math.isfinite(sum(state)):
-            bad = non_finite_fields(_OUTPUT_FIELDS, state)
+        if not math.isfinite(sum(values)):
+            bad = non_finite_fields(_OUTPUT_FIELDS, values)
             if bad:
                 sup.latch(tick, StopKind.QUICK, "non_finite", "smoother state " + ", ".join(bad))
         if drive_events:

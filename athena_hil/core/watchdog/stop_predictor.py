@@ -61,8 +61,8 @@ class _PlanSpan(NamedTuple):
 
 
 class _AxisPredictions:
-    """One axis's prediction state: the scratch copy the predictions run on, and the stops
-    already predicted (the watchdog's only cache across ticks for them).
+    """One channel's prediction state: the scratch copy the predictions run on, and the
+    stops already predicted.
 
     - ``stop_key`` / ``stop_span``: the last stop plan started on the scratch
       (``AxisSmoother.plan_key``) and the positions it spans: once the real axis runs
@@ -84,7 +84,11 @@ class _AxisPredictions:
 
 
 class StopPredictor:
-    """The stop guarantee over the Cartesian channels and q4 (channels 0..3)."""
+    """The stop guarantee over the Cartesian channels and q4 (channels 0..3).
+
+    Its only state across ticks is one :class:`_AxisPredictions` per channel (the
+    scratch axis and the stops already predicted); ``boundaries`` is read, never changed.
+    """
 
     def __init__(self, boundaries: Boundaries, accel_ticks: int, period_s: float):
         self._b = boundaries

@@ -192,15 +192,16 @@ class Supervision:
                        + ("not a finite number, mapped to 0" if what == "input_non_finite"
                           else "outside [-1, 1], clamped"))
 
-    def pause_for_stale_input(self, tick: int) -> bool:
-        """Stale input pauses (targets 0); True: paused."""
+    def pause_for_stale_input(self, tick: int) -> None:
+        """Stale input pauses (targets 0); the event marks where the pause begins."""
         if self.state is not WatchdogState.PAUSED:
             self.event(tick, "input_stale", "input stale: command set to zero through the smoother")
             self.state = WatchdogState.PAUSED
-        return True
 
-    def resume_on_neutral(self, tick: int, command_is_neutral: bool) -> bool:
-        """Paused: follow again on a fresh neutral command; True while still paused."""
+    def still_paused(self, tick: int, command_is_neutral: bool) -> bool:
+        """Paused by stale input, with fresh input again: a neutral command resumes
+        (RUNNING); a deflected one keeps the pause (True), so the robot never moves on
+        an intention from before the input went stale."""
         if self.state is not WatchdogState.PAUSED:
             return False
         if not command_is_neutral:
