@@ -10,6 +10,7 @@ that a_max cannot make within dt) are returned as warnings.
 from __future__ import annotations
 
 import dataclasses
+import enum
 import importlib.resources
 import math
 from dataclasses import dataclass
@@ -312,19 +313,52 @@ class WatchdogConfig:
     slowdown_time_s: float      # approach speed toward a boundary <= distance / this
 
 
+class RealtimeMode(str, enum.Enum):
+    """``loop.realtime.enabled``: ``auto`` tries every setting and says in one line which ones
+    this user may not make; ``true`` reports each setting that fails as a problem; ``false``
+    tries none.  A setting that fails never stops a run."""
+    AUTO = "auto"
+    ON = "true"
+    OFF = "false"
+
+    def __str__(self) -> str:
+        return self.value
+
+
+class SendPolicy(str, enum.Enum):
+    """``loop.send_policy``: when a cycle's setpoints (RPDOs) and its SYNC go out."""
+    DEADLINE = "deadline"              # at the next wake-up, before that cycle's compute
+    AFTER_COMPUTE = "after_compute"    # as soon as the cycle's compute is done
+
+    def __str__(self) -> str:
+        return self.value
+
+
 @dataclass(frozen=True)
 class RealtimeConfig:
-    enabled: bool
-    fifo_priority: int
-    cpu_affinity: tuple[int, ...]
+    """``loop.realtime``: SCHED_FIFO priorities of everything the cycle depends on
+    (docs/performance.md says why each is where it is), CPU affinity of the loop's thread,
+    memory locking and the garbage collector."""
+    mode: RealtimeMode
+    fifo_priority: int              # the loop's thread
+    cpu_affinity: tuple[int, ...]   # the loop's thread; empty: every CPU
     lock_memory: bool
     freeze_gc: bool
+    simulator_priority: int         # the in-process drive simulator's receive thread
+    bus_receive_priority: int       # python-can receive (Notifier) threads
+    recorder_priority: int          # the recorder's writer process
+
+    @property
+    def enabled(self) -> bool:
+        """Whether the settings are tried at all (``auto`` or ``true``)."""
+        return self.mode is not RealtimeMode.OFF
 
 
 @dataclass(frozen=True)
 class LoopConfig:
     spin_margin_s: float
     realtime: RealtimeConfig
+    send_policy: SendPolicy = SendPolicy.DEADLINE
 
 
 @dataclass(frozen=True)
@@ -334,6 +368,13 @@ class AxisDrive:
     counts_per_unit: float
     sign: int
     offset_counts: int
+
+
+@dataclass(frozen=True)
+class DriveIdentity:
+    """``drives.identity``: what every drive must report in 0x1018 (identity object)."""
+    vendor_id: int              # 0x1018:01
+    product_code: int           # 0x1018:02
 
 
 @dataclass(frozen=True)
@@ -348,6 +389,11 @@ class DrivesConfig:
     velocity_feedback: bool = False             # TPDO2: 0x606C velocity actual
     master_node_id: int = 0x7E                  # the master's heartbeat is 0x700 + this
     master_heartbeat_timeout_s: float = 0.3     # 0x1016 consumer time in each drive
+    boot_timeout_s: float = 5.0                 # wait this long for every node's boot-up or SDO answer
+    sdo_retries: int = 2                        # an SDO transfer without an answer is repeated this often
+    fault_reset_on_start: bool = False          # reset a drive found in FAULT at start (as run --fault-reset)
+    demand_latency_syncs: int = 1               # SYNCs from a target to the feedback that follows it
+    identity: DriveIdentity | None = None       # 0x1018 vendor and product every drive must report
 
 
 @dataclass(frozen=True)
@@ -479,6 +525,26 @@ def _parse_limits(root: Section) -> Limits:
     return Limits(placeholder, joints, workspace)
 
 
+#: drives.state_timeout_s when the key is missing: a CiA 402 transition of a real drive
+#: (commutation finding, brake release) may take a good part of a second.
+DEFAULT_STATE_TIMEOUT_S = 2.0
+MAX_SDO_RETRIES = 10
+MAX_DEMAND_LATENCY_SYNCS = 32
+
+
+def _parse_identity(sec: Section) -> DriveIdentity:
+    """``drives.identity: {vendor_id, product_code}`` (0x1018:01 and :02, unsigned 32 bit)."""
+    ident = sec.section("identity")
+    values = []
+    for name in ("vendor_id", "product_code"):
+        value = ident.integer(name, minimum=0)
+        if value > 0xFFFFFFFF:
+            raise ident.error(name, value, "an unsigned 32-bit integer (0..0xFFFFFFFF)")
+        values.append(value)
+    ident.finish()
+    return DriveIdentity(*values)
+
+
 def _parse_drives(root: Section) -> DrivesConfig:
     sec = root.section("drives")
     raw_axes = sec.raw("axes")
@@ -505,12 +571,23 @@ def _parse_drives(root: Section) -> DrivesConfig:
         sec.numbers("following_error_window", 4, positive=True),
         sec.boolean("velocity_feedforward"),
         sec.number("sdo_timeout_s", positive=True),
-        sec.number("state_timeout_s", positive=True),
+        sec.number("state_timeout_s", positive=True, default=DEFAULT_STATE_TIMEOUT_S),
         tuple(axes),
         sec.boolean("velocity_feedback", default=False),
         sec.integer("master_node_id", minimum=1, default=0x7E),
         sec.number("master_heartbeat_timeout_s", positive=True,    # default: 3 beats, in ms
-                   default=round(3000 * sec.number("heartbeat_producer_s", positive=True)) / 1000))
+                   default=round(3000 * sec.number("heartbeat_producer_s", positive=True)) / 1000),
+        sec.number("boot_timeout_s", positive=True, default=DrivesConfig.boot_timeout_s),
+        sec.integer("sdo_retries", minimum=0, default=DrivesConfig.sdo_retries),
+        sec.boolean("fault_reset_on_start", default=DrivesConfig.fault_reset_on_start),
+        sec.integer("demand_latency_syncs", minimum=0, default=DrivesConfig.demand_latency_syncs),
+        _parse_identity(sec) if sec.has("identity") else None)
+    if drives.sdo_retries > MAX_SDO_RETRIES:
+        raise sec.error("sdo_retries", drives.sdo_retries, f"an integer in 0..{MAX_SDO_RETRIES}")
+    if drives.demand_latency_syncs > MAX_DEMAND_LATENCY_SYNCS:
+        raise sec.error("demand_latency_syncs", drives.demand_latency_syncs,
+                        f"an integer in 0..{MAX_DEMAND_LATENCY_SYNCS} (SYNCs from a target to "
+                        "the feedback position that follows it)")
     # The drives supervise the master by its heartbeat (0x1016): its node id must be free,
     # and the consumer time a whole number of ms (0x1016 bits 0..15) above the producer time.
     if drives.master_node_id > 127 or drives.master_node_id in ids:
@@ -526,6 +603,43 @@ def _parse_drives(root: Section) -> DrivesConfig:
                         "a whole number of ms up to 65.535 s (0x1016 consumer time)")
     sec.finish()
     return drives
+
+
+_REALTIME_MODES = {"auto": RealtimeMode.AUTO, True: RealtimeMode.ON, False: RealtimeMode.OFF,
+                   "true": RealtimeMode.ON, "false": RealtimeMode.OFF}
+
+
+def _fifo_priority(rt: Section, name: str, default: Any = ...) -> int:
+    value = rt.integer(name, default=default)
+    if not 1 <= value <= 99:
+        raise rt.error(name, value, "a SCHED_FIFO priority in 1..99")
+    return value
+
+
+def _parse_realtime(rt: Section) -> RealtimeConfig:
+    """``loop.realtime``; the priorities beside the loop's default to places relative to it."""
+    found = rt.raw("enabled")
+    mode = found.lower() if isinstance(found, str) else found
+    if not isinstance(mode, (str, bool)) or mode not in _REALTIME_MODES:
+        raise rt.error("enabled", found, "auto, true or false")
+    cpus = rt.raw("cpu_affinity")
+    if not isinstance(cpus, list) or any(isinstance(c, bool) or not isinstance(c, int) or c < 0
+                                         for c in cpus):
+        raise rt.error("cpu_affinity", cpus, "a list of CPU numbers (integers >= 0)")
+    loop_priority = _fifo_priority(rt, "fifo_priority")
+    realtime = RealtimeConfig(
+        _REALTIME_MODES[mode], loop_priority, tuple(cpus), rt.boolean("lock_memory"),
+        rt.boolean("freeze_gc"),
+        simulator_priority=_fifo_priority(rt, "simulator_priority", max(1, loop_priority - 1)),
+        bus_receive_priority=_fifo_priority(rt, "bus_receive_priority", min(99, loop_priority + 1)),
+        recorder_priority=_fifo_priority(rt, "recorder_priority", max(1, loop_priority // 2)))
+    for name in ("fifo_priority", "simulator_priority"):
+        if realtime.recorder_priority > getattr(realtime, name):
+            raise rt.error("recorder_priority", realtime.recorder_priority,
+                           f"at most loop.realtime.{name} ({getattr(realtime, name)}): the "
+                           "recorder's writer must never preempt what the cycle waits for")
+    rt.finish()
+    return realtime
 
 
 def parse_config(data: Any, source: str = "<config>") -> RobotConfig:
@@ -573,17 +687,11 @@ def parse_config(data: Any, source: str = "<config>") -> RobotConfig:
     w.finish()
 
     lp = root.section("loop")
-    rt = lp.section("realtime")
-    cpus = rt.raw("cpu_affinity")
-    if not isinstance(cpus, list) or any(isinstance(c, bool) or not isinstance(c, int) or c < 0
-                                         for c in cpus):
-        raise rt.error("cpu_affinity", cpus, "a list of CPU numbers (integers >= 0)")
-    realtime = RealtimeConfig(rt.boolean("enabled"), rt.integer("fifo_priority", minimum=1),
-                              tuple(cpus), rt.boolean("lock_memory"), rt.boolean("freeze_gc"))
-    if realtime.fifo_priority > 99:
-        raise rt.error("fifo_priority", realtime.fifo_priority, "a SCHED_FIFO priority in 1..99")
-    rt.finish()
-    loop = LoopConfig(lp.number("spin_margin_s", non_negative=True), realtime)
+    realtime = _parse_realtime(lp.section("realtime"))
+    policy = lp.raw("send_policy", SendPolicy.DEADLINE.value)
+    if not isinstance(policy, str) or policy not in {p.value for p in SendPolicy}:
+        raise lp.error("send_policy", policy, " or ".join(p.value for p in SendPolicy))
+    loop = LoopConfig(lp.number("spin_margin_s", non_negative=True), realtime, SendPolicy(policy))
     if loop.spin_margin_s >= timing.setpoint_period_s:
         raise lp.error("spin_margin_s", loop.spin_margin_s,
                        f"less than the setpoint period t_s = {timing.setpoint_period_s} s")

@@ -70,7 +70,8 @@ def test_missing_section_is_named(raw):
     (("geometry", "l1_mm"), "200", "expected a number"),
     (("timing", "setpoint_period_s"), True, "expected a number"),
     (("kinematics", "fk_max_iterations"), 2.5, "expected an integer"),
-    (("loop", "realtime", "enabled"), "yes", "expected true or false"),
+    (("loop", "realtime", "freeze_gc"), "yes", "expected true or false"),
+    (("loop", "realtime", "enabled"), "yes", "expected auto, true or false"),
     (("geometry",), [1, 2], "expected a mapping"),
 ])
 def test_wrong_type_is_named(raw, path, bad, expected):
@@ -203,3 +204,85 @@ def test_check_config_cli_exit_codes(tmp_path, capsys):
 
     assert main(["check-config", str(tmp_path / "missing.yaml")]) == 2
     assert "file not found" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- loop
+def _parsed(raw: dict, edit) -> C.RobotConfig:
+    data = copy.deepcopy(raw)
+    edit(data)
+    return C.parse_config(data, source="robot-test.yaml")
+
+
+def test_shipped_loop_is_real_time_where_permitted_with_sync_on_the_deadline():
+    loop = C.load_config().loop
+    assert loop.realtime.mode is C.RealtimeMode.AUTO and loop.realtime.enabled
+    assert loop.send_policy is C.SendPolicy.DEADLINE
+    rt = loop.realtime
+    # the recorder's writer below the loop and the simulator; the receive threads above the loop
+    assert (rt.fifo_priority, rt.simulator_priority, rt.bus_receive_priority,
+            rt.recorder_priority) == (80, 79, 81, 40)
+
+
+@pytest.mark.parametrize("value,mode,enabled", [
+    ("auto", C.RealtimeMode.AUTO, True), ("AUTO", C.RealtimeMode.AUTO, True),
+    (True, C.RealtimeMode.ON, True), ("true", C.RealtimeMode.ON, True),
+    (False, C.RealtimeMode.OFF, False), ("false", C.RealtimeMode.OFF, False),
+])
+def test_realtime_modes(raw, value, mode, enabled):
+    rt = _parsed(raw, lambda d: d["loop"]["realtime"].__setitem__("enabled", value)).loop.realtime
+    assert rt.mode is mode and rt.enabled is enabled
+    assert str(rt.mode) == mode.value              # check-config prints the YAML word
+
+
+@pytest.mark.parametrize("value", [1, "on", None, [True]])
+def test_realtime_mode_refused(raw, value):
+    _refused(raw, lambda d: d["loop"]["realtime"].__setitem__("enabled", value),
+             "'loop.realtime.enabled'", "expected auto, true or false")
+
+
+def test_thread_priorities_default_relative_to_the_loop(raw):
+    rt = _parsed(raw, lambda d: d["loop"]["realtime"].__setitem__("fifo_priority", 50)).loop.realtime
+    assert (rt.simulator_priority, rt.bus_receive_priority, rt.recorder_priority) == (49, 51, 25)
+    edges = _parsed(raw, lambda d: d["loop"]["realtime"].__setitem__("fifo_priority", 99))
+    assert edges.loop.realtime.bus_receive_priority == 99
+    low = _parsed(raw, lambda d: d["loop"]["realtime"].__setitem__("fifo_priority", 1)).loop.realtime
+    assert (low.simulator_priority, low.recorder_priority) == (1, 1)
+
+
+def test_thread_priorities_configurable(raw):
+    def edit(d):
+        d["loop"]["realtime"].update(simulator_priority=85, bus_receive_priority=90,
+                                     recorder_priority=10)
+    rt = _parsed(raw, edit).loop.realtime
+    assert (rt.fifo_priority, rt.simulator_priority, rt.bus_receive_priority,
+            rt.recorder_priority) == (80, 85, 90, 10)
+
+
+@pytest.mark.parametrize("key,value,says", [
+    ("fifo_priority", 0, "a SCHED_FIFO priority in 1..99"),
+    ("fifo_priority", 100, "a SCHED_FIFO priority in 1..99"),
+    ("simulator_priority", 0, "a SCHED_FIFO priority in 1..99"),
+    ("bus_receive_priority", 120, "a SCHED_FIFO priority in 1..99"),
+    ("recorder_priority", 2.5, "an integer"),
+    ("recorder_priority", 81, "at most loop.realtime.fifo_priority (80)"),
+    ("simulator_priority", 30, "'loop.realtime.recorder_priority': found int 40, expected at most "
+                               "loop.realtime.simulator_priority (30)"),
+])
+def test_thread_priorities_refused(raw, key, value, says):
+    _refused(raw, lambda d: d["loop"]["realtime"].__setitem__(key, value), says)
+
+
+@pytest.mark.parametrize("value,policy", [("deadline", C.SendPolicy.DEADLINE),
+                                          ("after_compute", C.SendPolicy.AFTER_COMPUTE)])
+def test_send_policy(raw, value, policy):
+    assert _parsed(raw, lambda d: d["loop"].__setitem__("send_policy", value)).loop.send_policy is policy
+
+
+def test_send_policy_defaults_to_deadline_when_absent(raw):
+    assert _parsed(raw, lambda d: d["loop"].pop("send_policy")).loop.send_policy is C.SendPolicy.DEADLINE
+
+
+@pytest.mark.parametrize("value", ["later", "", 1, None, ["deadline"]])
+def test_send_policy_refused(raw, value):
+    _refused(raw, lambda d: d["loop"].__setitem__("send_policy", value),
+             "'loop.send_policy'", "expected deadline or after_compute")

@@ -33,7 +33,7 @@ from athena_hil.core.kinematics import FKError, Kinematics
 from athena_hil.inputs.scenario import ScenarioError
 from athena_hil.inputs.sources import INPUT_KINDS, InputError, InputSource, make_input
 from athena_hil.shell import outcome as outcome_mod
-from athena_hil.shell.realtime import apply_realtime, restore_gc
+from athena_hil.shell.realtime import apply_realtime
 from athena_hil.shell.recorder import Recorder, RecorderError
 from athena_hil.shell.timebase import FixedRateScheduler, MonotonicClock, SteppedClock
 
@@ -493,15 +493,17 @@ def _run_loop(args, plan: RunPlan, started: StartedRun, out: Path) -> EndedRun:
     from athena_hil.shell.records import STREAMS
 
     cfg = plan.cfg
-    recorder = None
+    recorder = realtime = None
     try:
         try:
             recorder = Recorder(out, STREAMS)
         except RecorderError as exc:
             raise StartRefused(f"the recorder cannot start: {exc}", "recorder") from None
-        applied, problems = apply_realtime(cfg.loop.realtime)
-        for line in problems:
-            print(f"warning: real-time: {line}", file=sys.stderr)
+        # Once the simulator's thread and the recorder's writer exist (read-only use of its pid).
+        realtime = apply_realtime(cfg.loop.realtime, recorder_pid=recorder._proc.pid,
+                                  stepped=args.fast)
+        for line in realtime.report.stderr_lines():
+            print(line, file=sys.stderr)
         clock = SteppedClock() if args.fast else MonotonicClock()
         period_ns = round(cfg.timing.setpoint_period_s * 1e9)
         start_ns = clock.now_ns() + period_ns
@@ -509,7 +511,7 @@ def _run_loop(args, plan: RunPlan, started: StartedRun, out: Path) -> EndedRun:
         plan.inputs.set_start_time(start_ns * 1e-9)
         facts = {"ended": False, "outcome": None, **_plan_facts(args, plan),
                  "start_tip_mm": list(started.tip0_mm), "start_q": list(started.q_meas),
-                 "realtime_applied": applied, "realtime_problems": problems,
+                 **realtime.report.summary_fields(),
                  "monotonic_to_wall_offset_ns": time.time_ns() - time.monotonic_ns()}
         # What the tools need to read the records, on disk before the first cycle: a run
         # killed outright (SIGKILL, power) keeps this one, marked "ended": false.
@@ -529,7 +531,8 @@ def _run_loop(args, plan: RunPlan, started: StartedRun, out: Path) -> EndedRun:
         if status is not None:
             status.end()
     finally:
-        restore_gc(cfg.loop.realtime)
+        if realtime is not None:
+            realtime.restore()
         plan.inputs.close()
         started.close_drives()
         record_report = recorder.close() if recorder is not None else None
