@@ -101,9 +101,6 @@ class Boundaries:
         self._far_mm = far_mm
         self._reach_mm = reach_mm
 
-    def is_box_face(self, j: int) -> bool:
-        return self.box_first <= j < self.box_end
-
     # ------------------------------------------------------------------ the tip
     def update(self, x: float, y: float, z: float, js: JointState) -> list[int]:
         """The margins, distances (and when the tip has moved far enough, the gradients) at

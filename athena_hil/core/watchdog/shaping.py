@@ -122,8 +122,9 @@ class Shaper:
         nearby = b.update(axes[0].p, axes[1].p, axes[2].p, js)
         limit, best = None, 1.0
         # Joint speeds: dq = J T with J's rows the gradients of q1..q3; scale all of T.
+        g_all, j0 = b.g, b.j0
         for k in range(3):
-            g = b.g[b.j0 + 2 * k]           # the gradient of q_k - lo: grad q_k
+            g = g_all[j0 + 2 * k]           # the gradient of q_k - lo: grad q_k
             dq = abs(g[0] * T[0] + g[1] * T[1] + g[2] * T[2])
             cap = JOINT_SPEED_FRACTION * self._vmax[k]
             if dq > cap:
@@ -144,7 +145,8 @@ class Shaper:
             if s < 1.0 and (s < best or limit is None):
                 best, limit = s, Limit(b.names[j], None, j, s)
         # Guarantee: only a boundary within a stop's reach can be crossed by it.
-        critical = [j for j in nearby if b.d[j] < self._reach_mm]
+        d, reach_mm = b.d, self._reach_mm
+        critical = [j for j in nearby if d[j] < reach_mm]
         if not critical:
             return limit
         return self._guarantee(smoother, T, a_cmd, critical) or limit

@@ -132,7 +132,8 @@ class StopPredictor:
                 worst += toward
             if worst < min(0.0, d[j]) - EPS_MM:
                 failing.append(j)
-        if failing or all(b.is_box_face(j) for j in nearby):
+        box_first, box_end = b.box_first, b.box_end
+        if failing or all(box_first <= j < box_end for j in nearby):
             return failing       # box faces are planes: the linear check is exact
         # The rest point, exactly.
         return b.failing_at_rest(axes[0].p + ext_t[0].end, axes[1].p + ext_t[1].end,
