@@ -15,10 +15,19 @@ from typing import Sequence
 
 from .base import AxisFeedback, DriveEvent, DriveEventKind
 from .constants import EMCY_FOLLOWING_ERROR, EMCY_NO_ERROR_MASK, NMT_OPERATIONAL, NMT_STATE_NAMES
-from .states import SW_FAULT, SW_FOLLOWING_ERROR, PowerState, describe_statusword, power_state
+from .states import (
+    SW_FAULT,
+    SW_FOLLOWING_ERROR,
+    SW_FOLLOWS_COMMAND,
+    SW_REMOTE,
+    PowerState,
+    describe_statusword,
+    power_state,
+)
 from .units import AxisScale
 
-#: Targets kept for the following check: the feedback answering an older SYNC is not checked.
+#: Targets kept for the following check (beyond the demand latency): the feedback answering
+#: an older SYNC is not checked.
 TARGET_HISTORY_TICKS = 64
 
 
@@ -34,6 +43,7 @@ class _AxisWatch:
     stale: bool = False
     heartbeat_lost: bool = False
     following: bool = False
+    not_following_command: bool = False   # enabled, but statusword bit 9 or bit 12 is 0
 
 
 class DriveMonitor:
@@ -44,8 +54,12 @@ class DriveMonitor:
 
     - FAULT on the rising edge of statusword bit 3; STATE_ERROR when a drive that
       should be enabled leaves OPERATION ENABLED without a fault;
-    - FOLLOWING_ERROR on statusword bit 13, EMCY 0x8611, or when the feedback
-      position differs from the target of the SYNC it answers by more than the window;
+    - STATE_ERROR also when an enabled drive reports statusword bit 9 (remote) or bit 12
+      (CSP: the drive follows the command value) as 0: it no longer takes the targets;
+    - FOLLOWING_ERROR on statusword bit 13, EMCY 0x8611, or when the feedback position
+      of SYNC k differs by more than the window from the target of SYNC k - L, L the
+      drive's demand latency in SYNCs (``demand_latency_syncs``): a drive reports at SYNC k
+      where it got to with the target it was sent L SYNCs before;
     - HEARTBEAT_LOST when the last heartbeat is older than 1.5 x producer time;
     - FEEDBACK_STALE when the last feedback is older than 3 feedback periods.
 
@@ -53,8 +67,11 @@ class DriveMonitor:
     """
 
     def __init__(self, scales: Sequence[AxisScale], windows: Sequence[float], t_s: float,
-                 feedback_divisor: int, heartbeat_producer_s: float | None):
+                 feedback_divisor: int, heartbeat_producer_s: float | None,
+                 demand_latency_syncs: int = 0):
         self.axes = [_AxisWatch(s, w) for s, w in zip(scales, windows, strict=True)]
+        self.demand_latency_syncs = demand_latency_syncs
+        self._history_ticks = TARGET_HISTORY_TICKS + demand_latency_syncs
         self._by_node = {s.node_id: i for i, s in enumerate(scales)}
         self.stale_after_ticks = 3 * feedback_divisor
         # Heartbeat lost when age * t_s > 1.5 * producer; compared in ticks.
@@ -92,7 +109,7 @@ class DriveMonitor:
         """Remember the targets sent with the SYNC of ``tick`` (for the following check)."""
         if tick not in self._targets:
             self._target_ticks.append(tick)
-            if len(self._target_ticks) > TARGET_HISTORY_TICKS:
+            if len(self._target_ticks) > self._history_ticks:
                 self._targets.pop(self._target_ticks.popleft(), None)
         self._targets[tick] = tuple(targets)
 
@@ -107,17 +124,36 @@ class DriveMonitor:
         if (self.expect_enabled and not statusword & SW_FAULT
                 and state is not PowerState.OPERATION_ENABLED and not a.following):
             self._enabled_lost(i, tick, statusword)
+        if self.expect_enabled and state is PowerState.OPERATION_ENABLED:
+            self._check_command_bits(i, tick, statusword)
         if statusword & SW_FOLLOWING_ERROR:
             self._following(i, tick, f"statusword bit 13 (0x{statusword:04X})")
         else:
-            target = self._targets.get(tick, (None,) * len(self.axes))[i]
+            sent = tick - self.demand_latency_syncs
+            target = self._targets.get(sent, (None,) * len(self.axes))[i]
             if target is not None and state is PowerState.OPERATION_ENABLED:
                 error = position - target
                 if abs(error) > a.window:
-                    self._following(i, tick, f"|target {target:.6g} - actual {position:.6g}| = "
-                                             f"{abs(error):.6g} > window {a.window:g} (master check)")
+                    self._following(i, tick, f"|target {target:.6g} (tick {sent}) - actual "
+                                             f"{position:.6g} (tick {tick})| = {abs(error):.6g} "
+                                             f"> window {a.window:g} (master check)")
                     return
             a.following = False
+
+    def _check_command_bits(self, i: int, tick: int, statusword: int) -> None:
+        """Bit 9 (remote: the drive takes the controlword) and bit 12 (CSP: it follows the
+        target) of an enabled drive; one STATE_ERROR per episode."""
+        a = self.axes[i]
+        missing = [name for bit, name in ((SW_REMOTE, "bit 9 (remote)"),
+                                          (SW_FOLLOWS_COMMAND, "bit 12 (drive follows the command value)"))
+                   if not statusword & bit]
+        if not missing:
+            a.not_following_command = False
+        elif not a.not_following_command:
+            a.not_following_command = True
+            self.event(DriveEventKind.STATE_ERROR, i, tick,
+                       f"statusword 0x{statusword:04X} in OPERATION ENABLED has {' and '.join(missing)} "
+                       "= 0: the drive does not take the master's targets")
 
     def _enabled_lost(self, i: int, tick: int, statusword: int) -> None:
         if i not in self._enabled_lost_reported:

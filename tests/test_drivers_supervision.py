@@ -172,11 +172,11 @@ def test_master_heartbeat_in_the_can_log_at_its_period(tmp_path, producer_s):
     assert all(frames[i][1] == b"\x05" for i in beats)            # NMT OPERATIONAL
     assert len(beats) == sent
     syncs_before = [sum(1 for c, _ in frames[:i] if c == 0x080) for i in beats]
-    # Enable's first cycle carries one, then every `every` SYNCs; one more at its end; then
-    # the loop's first write carries one, and every `every` SYNCs after it (45 writes, then
-    # close()'s disable).
-    assert syncs_before == (list(range(0, enable_syncs, every)) + [enable_syncs]
-                            + list(range(enable_syncs, enable_syncs + 46, every)))
+    # Enable's first cycle carries one, then every `every` SYNCs, one cadence from the first
+    # enable SYNC through the 45 writes to close()'s disable.
+    total_syncs = sum(1 for c, _ in frames if c == 0x080)
+    assert total_syncs > enable_syncs + 45
+    assert syncs_before == list(range(0, total_syncs, every))
 
 
 # --------------------------------------------------------------------------- the drives' reaction
@@ -216,7 +216,12 @@ def test_a_dead_master_is_quick_stopped_by_every_drive_in_real_time():
 def test_lost_heartbeat_with_syncs_going_on_quick_stops_by_sync_count(stepped_system):
     drives, sim, bus, _ = stepped_system()
     limit = round(TIMEOUT_S / T_S)                    # 30 SYNCs, each one period
-    last_beat_k, events, positions = None, [], []
+    every = drives.heartbeat_every
+    # One beat every `every` SYNCs from enable's first: the last one of enable, in loop ticks
+    # (write k is SYNC number enable_syncs + k - 1).
+    enable_syncs = drives.counters["sync_sent"]
+    last_beat_k = (enable_syncs - 1) // every * every - enable_syncs + 1
+    events, positions = [], []
     for k in range(1, 120):
         before = bus.forwarded
         bus.drop = k >= 15
@@ -233,7 +238,7 @@ def test_lost_heartbeat_with_syncs_going_on_quick_stops_by_sync_count(stepped_sy
             # One SYNC past the consumer time, and for good (the 0x0F does not re-enable).
             assert states == [PowerState.QUICK_STOP_ACTIVE] * 4, (k, silent)
             positions.append([d.position for d in sim.drives])
-    assert 10 <= last_beat_k < 15
+    assert 15 - every <= last_beat_k < 15
     emcy = [e for e in events if e.kind is DriveEventKind.EMCY and e.emcy_code == EMCY_HEARTBEAT]
     assert sorted(e.node_id for e in emcy) == NODES
     assert any(e.kind is DriveEventKind.STATE_ERROR for e in events)   # the master sees it too
