@@ -19,6 +19,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from athena_hil.core.command import CommandMapper
+from athena_hil.core.cycle import Cycle, CycleInput
 from athena_hil.config import load_config
 from athena_hil.core.kinematics import Kinematics, NonFiniteInputError, UnreachableError
 from athena_hil.core.smoothing import AxisSmoother, Smoother
@@ -73,35 +74,34 @@ class Run:
 
 def closed_loop(cfg, deflection, seconds, tip0=X0, *, wd=None, kin=None, run=None,
                 stale=lambda t: False):
-    """The loop's steps 1-6 at t_s: sample every u ticks, map, scale, smooth, IKM, check."""
+    """The loop's stages 2-6 at t_s through the core's Cycle: a sample every u ticks, then
+    map, scale, smooth, IKM, check."""
     kin = kin or (KIN if cfg.kinematics == CFG.kinematics else Kinematics.from_config(cfg))
     if run is None:
-        sm = Smoother(cfg.timing, tip0, q4_channel=cfg.command.twist_enabled)
-        run = Run(wd or Watchdog(cfg, kin), sm, [], [], [], [], [], [])
-        run.mapper = CommandMapper(cfg.command)
+        cycle = Cycle(cfg, kin, tip0, watchdog=wd)
+        run = Run(cycle.watchdog, cycle.smoother, [], [], [], [], [], [])
+        run.cycle = cycle
         run.k = 0
-        run.mapped = run.mapper.map((0.0, 0.0, 0.0))
     t_s, u = cfg.timing.setpoint_period_s, cfg.timing.ticks_per_input
     for _ in range(round(seconds / t_s)):
         k = run.k
-        if k % u == 0:
-            run.mapped = run.mapper.map(deflection(k * t_s))
-        dec = run.wd.scale_targets(k, run.smoother, run.mapped, input_stale=stale(k * t_s))
-        run.smoother.set_targets(dec.targets)
-        out = run.smoother.step()
-        try:
-            js, err = kin.joint_state(*out[:9]), None
-        except (UnreachableError, NonFiniteInputError) as exc:
-            js, err = None, exc
-        run.wd.check_joints(k, out, js, err)
-        run.tips.append(out[:3])
-        run.vels.append(out[3:6])
-        run.accels.append(out[6:9])
-        run.joints.append(js)
-        run.scales.append(dec.scale)
+        sample = _deflection4(deflection(k * t_s)) if k % u == 0 else None
+        res = run.cycle.step(CycleInput(k, sample, input_stale=stale(k * t_s)))
+        out = res.output
+        run.tips.append((out.x_mm, out.y_mm, out.z_mm))
+        run.vels.append((out.vx_mm_s, out.vy_mm_s, out.vz_mm_s))
+        run.accels.append((out.ax_mm_s2, out.ay_mm_s2, out.az_mm_s2))
+        run.joints.append(res.joint_state)
+        run.scales.append(res.targets.scale)
         run.states.append(run.wd.state)
         run.k += 1
     return run
+
+
+def _deflection4(d) -> tuple[float, float, float, float]:
+    """A test's (x, y, z) or (x, y, z, twist) deflection as the four channels a sample has."""
+    d = tuple(d)
+    return d + (0.0,) * (4 - len(d))
 
 
 def push(cfg, direction, seconds=6.0, tip0=X0):
@@ -367,7 +367,7 @@ def test_stale_input_goes_to_zero_through_the_smoother_and_resumes_on_neutral():
 
 def test_input_fault_is_a_latched_controlled_stop():
     run = _cruise(seconds=0.6)
-    mapped = run.mapper.map((0.0, 1.0, 0.0))
+    mapped = run.cycle.mapper.map((0.0, 1.0, 0.0))
     k = run.k
     dec = run.wd.scale_targets(k, run.smoother, mapped, input_fault="space mouse lost: read failed")
     assert dec.state is WatchdogState.STOPPING and dec.stop is StopKind.CONTROLLED
@@ -407,7 +407,7 @@ def test_every_drive_event_kind_has_a_stated_reaction():
 @pytest.mark.parametrize("kind", list(DriveEventKind))
 def test_each_drive_event_gives_its_stop(kind):
     run = _cruise(seconds=0.6)
-    mapped = run.mapper.map((0.0, 1.0, 0.0))
+    mapped = run.cycle.mapper.map((0.0, 1.0, 0.0))
     ev = DriveEvent(kind, 2, "q2", run.k, f"node 2 (q2): injected {kind.value}")
     dec = run.wd.scale_targets(run.k, run.smoother, mapped, drive_events=[ev])
     expected = EXPECTED_REACTION[kind]
@@ -441,7 +441,7 @@ def test_quick_stop_overrides_a_controlled_stop_but_not_the_reverse():
 def test_n_overruns_in_a_row_stop_and_n_minus_1_do_not():
     n = CFG.watchdog.max_consecutive_overruns
     run = _cruise(seconds=0.3)
-    mapped = run.mapper.map((0.0, 1.0, 0.0))
+    mapped = run.cycle.mapper.map((0.0, 1.0, 0.0))
     dec = run.wd.scale_targets(run.k, run.smoother, mapped, overruns_in_a_row=n - 1)
     assert dec.state is WatchdogState.RUNNING and dec.targets[1][0] == 10.0
     dec = run.wd.scale_targets(run.k + 1, run.smoother, mapped, overruns_in_a_row=n)
