@@ -347,6 +347,7 @@ class RealtimeConfig:
     simulator_priority: int         # the in-process drive simulator's receive thread
     bus_receive_priority: int       # python-can receive (Notifier) threads
     recorder_priority: int          # the recorder's writer process
+    simulator_on_loop_cpu: bool = True   # the simulator's thread and the loop on one CPU
 
     @property
     def enabled(self) -> bool:
@@ -632,7 +633,8 @@ def _parse_realtime(rt: Section) -> RealtimeConfig:
         rt.boolean("freeze_gc"),
         simulator_priority=_fifo_priority(rt, "simulator_priority", max(1, loop_priority - 1)),
         bus_receive_priority=_fifo_priority(rt, "bus_receive_priority", min(99, loop_priority + 1)),
-        recorder_priority=_fifo_priority(rt, "recorder_priority", max(1, loop_priority // 2)))
+        recorder_priority=_fifo_priority(rt, "recorder_priority", max(1, loop_priority // 2)),
+        simulator_on_loop_cpu=rt.boolean("simulator_on_loop_cpu", default=True))
     for name in ("fifo_priority", "simulator_priority"):
         if realtime.recorder_priority > getattr(realtime, name):
             raise rt.error("recorder_priority", realtime.recorder_priority,

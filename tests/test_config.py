@@ -286,3 +286,11 @@ def test_send_policy_defaults_to_deadline_when_absent(raw):
 def test_send_policy_refused(raw, value):
     _refused(raw, lambda d: d["loop"].__setitem__("send_policy", value),
              "'loop.send_policy'", "expected deadline or after_compute")
+
+
+def test_simulator_on_loop_cpu(raw):
+    assert C.load_config().loop.realtime.simulator_on_loop_cpu is True      # absent: true
+    off = _parsed(raw, lambda d: d["loop"]["realtime"].__setitem__("simulator_on_loop_cpu", False))
+    assert off.loop.realtime.simulator_on_loop_cpu is False
+    _refused(raw, lambda d: d["loop"]["realtime"].__setitem__("simulator_on_loop_cpu", "yes"),
+             "'loop.realtime.simulator_on_loop_cpu'", "expected true or false")

@@ -12,6 +12,7 @@ import re
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -42,6 +43,14 @@ def _sched(pid: int, tid: int) -> tuple[int, int]:
     stat = Path(f"/proc/{pid}/task/{tid}/stat").read_text()
     fields = stat.rsplit(")", 1)[1].split()        # after "pid (comm)": field 3 is index 0
     return int(fields[38]), int(fields[37])
+
+
+def _cpus(pid: int, tid: int) -> str:
+    """The CPUs a thread may run on, as /proc lists them ("0-1", "1")."""
+    for line in Path(f"/proc/{pid}/task/{tid}/status").read_text().splitlines():
+        if line.startswith("Cpus_allowed_list:"):
+            return line.split(":", 1)[1].strip()
+    raise AssertionError(f"no Cpus_allowed_list for thread {tid}")
 
 
 def _run_cmd(out: Path, *args: str) -> list[str]:
@@ -92,6 +101,8 @@ def test_auto_puts_every_thread_and_process_of_the_cycle_under_fifo(tmp_path):
                 if role != "recorder writer"}
         writer_pid = ids["recorder writer"][0]
         seen["recorder writer"] = _sched(writer_pid, writer_pid)
+        cpus = {role: _cpus(proc.pid, tid) for role, (tid, _) in ids.items()
+                if role != "recorder writer"}
     finally:
         stdout, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 0, stderr
@@ -102,6 +113,10 @@ def test_auto_puts_every_thread_and_process_of_the_cycle_under_fifo(tmp_path):
         "loop thread": 80, "drive simulator thread": 79, "recorder writer": 40}
     # the writer is the run's child: a pid of that process, not of another one
     assert writer_pid != proc.pid
+    # the loop and the simulator's thread share one CPU, the highest this process may use
+    cpu = str(max(os.sched_getaffinity(0)))
+    assert cpus == {"loop thread": cpu, "drive simulator thread": cpu}
+    assert f"loop thread (tid {ids['loop thread'][0]}): CPU affinity [{cpu}]" in start["realtime_applied"]
     assert "memory locked (mlockall)" in start["realtime_applied"]
     s = summary(out)
     assert s["realtime_mode"] == "auto" and s["realtime_problems"] == []
@@ -146,6 +161,23 @@ def test_auto_without_permission_is_one_note_line_and_the_run_completes(tmp_path
                      "memory locked"], s["realtime_not_permitted"]
     # what needs no permission is still made
     assert s["realtime_applied"] == ["garbage collector frozen and disabled for the run"]
+
+
+@needs_fifo
+def test_simulator_on_loop_cpu_false_leaves_the_threads_unpinned(tmp_path):
+    cfg = write_config(tmp_path / "c.yaml", lambda d: d["loop"]["realtime"].update(
+        simulator_on_loop_cpu=False))
+    out = tmp_path / "run"
+    proc = _start(_run_cmd(out, "--duration", "1.5", "--config", str(cfg)))
+    try:
+        start = _wait_for_start_summary(proc, out)
+        ids = _ids(start["realtime_applied"])
+        cpus = {_cpus(proc.pid, ids[role][0]) for role in ("loop thread", "drive simulator thread")}
+    finally:
+        proc.communicate(timeout=60)
+    assert proc.returncode == 0
+    assert cpus == {_cpus(os.getpid(), threading.get_native_id())}
+    assert not any("CPU affinity" in a for a in start["realtime_applied"])
 
 
 @needs_setpriv
@@ -210,6 +242,8 @@ during = {"loop": os.sched_getscheduler(0) & ~os.SCHED_RESET_ON_FORK,
           "loop_priority": os.sched_getparam(0).sched_priority,
           "affinity": sorted(os.sched_getaffinity(0)), "gc": gc.isenabled(),
           "sim": os.sched_getparam(sim.native_id).sched_priority,
+          "sim_affinity": sorted(os.sched_getaffinity(sim.native_id)),
+          "other_affinity": sorted(os.sched_getaffinity(other.native_id)),
           "other": os.sched_getscheduler(other.native_id),
           "notifier": [os.sched_getparam(t.native_id).sched_priority
                        for t in threading.enumerate() if t.name.startswith("Notifier for bus")]}
@@ -229,11 +263,15 @@ def test_in_process_settings_are_undone_and_threads_found_by_name():
     assert done.returncode == 0, done.stderr
     r = json.loads(done.stdout)
     assert r["during"]["loop"] == SCHED_FIFO and r["during"]["loop_priority"] == 80
-    assert r["during"]["affinity"] == [0] and r["during"]["gc"] is False
+    # cpu_affinity [0]: the loop there, and the simulator's thread with it
+    assert r["during"]["affinity"] == [0] and r["during"]["sim_affinity"] == [0]
+    assert r["during"]["other_affinity"] == r["before"][1]
+    assert r["during"]["gc"] is False
     assert r["during"]["sim"] == 79 and r["during"]["notifier"] == [81]
     assert r["during"]["other"] == SCHED_OTHER           # only the threads the cycle depends on
     assert r["after"] == r["before"] and r["before"][0] == SCHED_OTHER
     assert r["gc_after"] is True
-    assert "loop thread: CPU affinity [0]" in r["applied"]
+    assert any(a.startswith("loop thread (tid ") and a.endswith(": CPU affinity [0]")
+               for a in r["applied"])
     assert any(a.startswith("bus receive thread (tid ") and a.endswith(": SCHED_FIFO 81")
                for a in r["applied"])

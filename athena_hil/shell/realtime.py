@@ -45,6 +45,7 @@ BUS_RECEIVE_THREAD_PREFIX = "Notifier for bus"   # python-can's can.Notifier rea
 FIFO_PERMISSION = "SCHED_FIFO needs root, CAP_SYS_NICE or an rtprio limit in limits.conf"
 MLOCK_PERMISSION = "mlockall needs CAP_IPC_LOCK or a memlock limit"
 MEMORY_LOCKING = "memory locking"
+SIMULATOR_ROLE = "drive simulator thread"
 
 
 class Target(NamedTuple):
@@ -162,19 +163,17 @@ def apply_realtime(rt: RealtimeConfig, *, recorder_pid: int | None = None,
                    frozenset(os.sched_getaffinity(0)))
     applied: list[str] = []
     failures: list[Failure] = []
-    if rt.cpu_affinity:
-        try:
-            os.sched_setaffinity(0, set(rt.cpu_affinity))
-            applied.append(f"loop thread: CPU affinity {sorted(rt.cpu_affinity)}")
-        except (OSError, ValueError) as exc:
-            failures.append(Failure(f"loop thread: CPU affinity {list(rt.cpu_affinity)}",
-                                    "CPU affinity", _reason(exc), False))
+    scheduled: list[Target] = []
     for target in cycle_targets(rt, recorder_pid):
         failure = _set_fifo(target)
         if failure is None:
             applied.append(f"{target.label}: SCHED_FIFO {target.priority}")
+            scheduled.append(target)
         else:
             failures.append(failure)
+    pinned, pin_failures = _pin(rt, scheduled)
+    applied += pinned
+    failures += pin_failures
     memory_locked = False
     if rt.lock_memory:
         failure = _lock_memory()
@@ -192,6 +191,36 @@ def apply_realtime(rt: RealtimeConfig, *, recorder_pid: int | None = None,
     return RealtimeSession(report, saved, memory_locked, rt.freeze_gc)
 
 
+def _pin(rt: RealtimeConfig, scheduled: Sequence[Target]) -> tuple[list[str], list[Failure]]:
+    """CPU affinity: the loop's thread on ``cpu_affinity``; with the in-process simulator
+    (``simulator_on_loop_cpu``, both threads under SCHED_FIFO) the loop and the simulator's
+    thread on one CPU, the highest of ``cpu_affinity`` or of the CPUs this process may use.
+    The two threads share the GIL, so a second CPU gives them no parallelism, only a second
+    CPU's stalls: on one CPU a stall holds up both (the loop then overruns once) instead of
+    the simulator alone (its feedback then goes stale while the loop goes on).  Without
+    SCHED_FIFO they are left where the kernel's balancer puts them."""
+    loop = Target("loop thread", f"tid {threading.get_native_id()}", 0, rt.fifo_priority)
+    fifo_loop = any(t.tid == 0 for t in scheduled)
+    shared = [t for t in scheduled if t.role == SIMULATOR_ROLE]
+    if rt.simulator_on_loop_cpu and fifo_loop and shared:
+        cpu = max(rt.cpu_affinity or os.sched_getaffinity(0))
+        pins = [(t, {cpu}) for t in (loop, *shared)]
+    elif rt.cpu_affinity:
+        pins = [(loop, set(rt.cpu_affinity))]
+    else:
+        return [], []
+    applied: list[str] = []
+    failures: list[Failure] = []
+    for target, cpus in pins:
+        setting = f"{target.label}: CPU affinity {sorted(cpus)}"
+        try:
+            os.sched_setaffinity(target.tid, cpus)
+            applied.append(setting)
+        except (OSError, ValueError) as exc:
+            failures.append(Failure(setting, "CPU affinity", _reason(exc), False))
+    return applied, failures
+
+
 def cycle_targets(rt: RealtimeConfig, recorder_pid: int | None = None,
                   threads: Sequence[threading.Thread] | None = None) -> list[Target]:
     """The calling thread (the loop), the simulator's and python-can's receive threads
@@ -202,7 +231,7 @@ def cycle_targets(rt: RealtimeConfig, recorder_pid: int | None = None,
         if thread is current or thread.native_id is None or not thread.is_alive():
             continue
         if thread.name == SIMULATOR_THREAD_NAME:
-            role, priority = "drive simulator thread", rt.simulator_priority
+            role, priority = SIMULATOR_ROLE, rt.simulator_priority
         elif thread.name.startswith(BUS_RECEIVE_THREAD_PREFIX):
             role, priority = "bus receive thread", rt.bus_receive_priority
         else:

@@ -88,6 +88,7 @@ loop:
     #   bus_receive_priority   python-can receive (Notifier) threads (fifo_priority + 1)
     #   recorder_priority      the recorder's writer process (fifo_priority // 2, at most
     #                          fifo_priority and simulator_priority)
+    #   simulator_on_loop_cpu  the simulator's thread and the loop's on one CPU (true)
     cpu_affinity: []       # the loop's thread; e.g. [3] for an isolated core
     lock_memory: true      # mlockall(MCL_CURRENT | MCL_FUTURE)
     freeze_gc: true        # gc.freeze() + gc.disable() for the run
