@@ -30,8 +30,9 @@ RUN_EXIT_CODES: tuple[tuple[int, str], ...] = (
               "Ctrl-C/SIGTERM; no fault seen, record complete"),
     (EXIT_USAGE_ERROR, "bad arguments, config, scenario, replay record or fault spec; "
                        "nothing was started and no run directory is left"),
-    (EXIT_FAULT_STOP, "a fault stopped the robot (drive, bus, input, watchdog, overruns); "
-                      "summary.json names the first one"),
+    (EXIT_FAULT_STOP, "a fault stopped the robot (drive, bus, input, watchdog, overruns), "
+                      "or a drive could not be confirmed disabled at the end; summary.json "
+                      "names the first fault and each drive not confirmed disabled"),
     (EXIT_REFUSED, "the start was refused (no input device, drives not answering or not "
                    "enabling, a measured pose outside the limits, no recorder): nothing moved"),
     (EXIT_RECORDER_FAILURE, "the record is incomplete (rows or can.log frames lost, or the "
@@ -77,11 +78,22 @@ class Outcome:
     first_fault: FirstFault | None
     record_complete: bool
     exit_code: int
+    # Every drive confirmed disabled by its statusword at the end; else what was not (the
+    # run's summary.json has the drives' stop report itself under "drives_stop").
+    drives_disabled: bool = True
+    disable_unconfirmed: str | None = None
 
     def as_json(self) -> dict:
         return {"outcome": self.outcome, "stop_category": self.category,
                 "first_fault": None if self.first_fault is None else self.first_fault.as_json(),
                 "record_complete": self.record_complete, "exit_code": self.exit_code}
+
+    def with_disable_unconfirmed(self, detail: str) -> "Outcome":
+        """The same end with a drive that could not be confirmed disabled (``detail`` names
+        it and what the master did): exit 4 unless the run already exits with a fault."""
+        code = EXIT_FAULT_STOP if self.exit_code in (EXIT_OK, EXIT_RECORDER_FAILURE) else self.exit_code
+        return dataclasses.replace(self, drives_disabled=False, disable_unconfirmed=detail,
+                                   exit_code=code)
 
     def with_record_incomplete(self) -> "Outcome":
         """The same end with a record found incomplete afterwards (the final summary.json
@@ -98,6 +110,8 @@ class Outcome:
             text += f"; first fault {f.kind}{node} at tick {f.tick}: {f.detail}"
         if not self.record_complete:
             text += "; record incomplete"
+        if not self.drives_disabled:
+            text += f"; drives NOT confirmed disabled: {self.disable_unconfirmed}"
         return f"{text}; exit {self.exit_code}"
 
 

@@ -92,6 +92,10 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="with --sim: inject a simulator fault (repeatable); also "
                         "overrun@TIME[=COUNT] (loop stalls, with or without --sim) and, with "
                         "--input sim-spacemouse, hid_*@TIME[=PARAM] (space-mouse faults)")
+    p.add_argument("--fault-reset", action="store_true",
+                   help="reset a drive found in FAULT at start (controlword bit 7, rising edge) "
+                        "and go on; without it such a drive refuses the start, naming its 0x603F "
+                        "error code (also drives.fault_reset_on_start)")
     p.add_argument("--out", metavar="DIR",
                    help="run directory, created new (an existing one is refused); default "
                         "runs/<date>-<time>.<microseconds>-<suffix>/")
@@ -408,11 +412,18 @@ def _start_drives(args, plan: RunPlan, out: Path):
         closer, can_log = drives.close, None
     try:
         drives.configure()
-        q_meas = drives.enable(0)
+        q_meas = drives.enable(0, fault_reset=args.fault_reset or cfg.drives.fault_reset_on_start)
     except DriveError as exc:
         closer()
         raise StartRefused(f"drive start-up failed: {exc}", "drive") from None
     return drives, closer, q_meas, can_log
+
+
+def _first_deadline(drives, not_before_ns: int) -> int:
+    """The loop's first deadline: the CiA 402 master's next SYNC slot at or after
+    ``not_before_ns`` (it keeps SYNC going until then); other drives: ``not_before_ns``."""
+    hand_over = getattr(drives, "hand_over", None)
+    return not_before_ns if hand_over is None else hand_over(not_before_ns)
 
 
 def bumpless_start(cfg: RobotConfig, kin: Kinematics, q_meas) -> tuple[float, float, float]:
@@ -474,18 +485,21 @@ def run_main(args: argparse.Namespace) -> int:
     """
     plan = plan_run(args)
     out = create_run_dir(args.out)
-    try:
-        started = start_run(args, plan, out)
-        ended = _run_loop(args, plan, started, out)
-    except StartRefused as exc:
-        raise _leave_refused(out, args, plan, exc) from None
-    except BaseException:
-        _remove_if_empty(out)
-        raise
-    return _finish(out, started, ended)
+    # From before the first enable command: a signal during the start interrupts it (the
+    # drives end disabled on the way out, exit 130); in the loop it is a stop request.
+    with _Signals() as signals:
+        try:
+            started = start_run(args, plan, out)
+            ended = _run_loop(args, plan, started, out, signals)
+        except StartRefused as exc:
+            raise _leave_refused(out, args, plan, exc) from None
+        except BaseException:
+            _remove_if_empty(out)
+            raise
+        return _finish(out, started, ended)
 
 
-def _run_loop(args, plan: RunPlan, started: StartedRun, out: Path) -> EndedRun:
+def _run_loop(args, plan: RunPlan, started: StartedRun, out: Path, signals: "_Signals") -> EndedRun:
     """The recorder, the real-time settings, the start summary, then the loop until it has
     stopped the robot; the input, the drives and the recorder are closed on every way out."""
     # The loop pulls in every stage; imported here so other subcommands start fast.
@@ -522,12 +536,17 @@ def _run_loop(args, plan: RunPlan, started: StartedRun, out: Path) -> EndedRun:
                                "recorder") from None
         status = _StatusLine(cfg) if sys.stdout.isatty() else None
         print(f"run: started, recording to {out}/ (Ctrl-C stops)", flush=True)
-        with _Signals() as signals:
-            loop = ControlLoop(cfg, plan.kin, plan.inputs, started.drives, recorder, scheduler,
-                               start_tip_mm=started.tip0_mm, start_q=started.q_meas,
-                               duration_ticks=plan.duration_ticks, stop_request=signals,
-                               status=status, loop_faults=plan.faults.loop)
-            result = loop.run()
+        loop = ControlLoop(cfg, plan.kin, plan.inputs, started.drives, recorder, scheduler,
+                           start_tip_mm=started.tip0_mm, start_q=started.q_meas,
+                           duration_ticks=plan.duration_ticks, stop_request=signals,
+                           status=status, loop_faults=plan.faults.loop)
+        if not args.fast:
+            # The first deadline on the drives' SYNC grid: the master keeps SYNC going until
+            # the loop's first cycle sends it, so the drives see no gap.
+            scheduler.next_deadline_ns = _first_deadline(started.drives, clock.now_ns() + period_ns)
+            plan.inputs.set_start_time(scheduler.next_deadline_ns * 1e-9)
+        signals.raising = False        # from here a signal is the loop's stop request
+        result = loop.run()
         if status is not None:
             status.end()
     finally:
@@ -554,7 +573,11 @@ def _finish(out: Path, started: StartedRun, ended: EndedRun) -> int:
     report, can_log = ended.record_report, started.can_log
     complete = report["records_lost"] == 0 and not (can_log is not None and can_log.error)
     outcome = outcome_mod.classify(ended.result, record_complete=complete)
-    summary = {**ended.facts, **_result_facts(ended, started), **outcome.as_json(), "ended": True}
+    stop = getattr(started.drives, "stop_report", None)     # the CiA 402 master's
+    if stop is not None and not stop.all_confirmed:
+        outcome = outcome.with_disable_unconfirmed(stop.describe())
+    summary = {**ended.facts, **_result_facts(ended, started), **outcome.as_json(), "ended": True,
+               "drives_stop": None if stop is None else stop.as_json()}
     _print_summary(out, summary, outcome)
     if can_log is not None and can_log.error:
         print(f"athena-hil run: error: {can_log.error}: {can_log.frames_lost} frames not logged",
@@ -625,10 +648,13 @@ def _print_summary(out: Path, s: dict, outcome: outcome_mod.Outcome) -> None:
 
 # --------------------------------------------------------------------------- helpers of the loop
 class _Signals:
-    """SIGINT/SIGTERM become a stop request named after the signal."""
+    """SIGINT/SIGTERM become a stop request named after the signal.  While ``raising``
+    (the start, before the loop runs) the first one also raises KeyboardInterrupt, so the
+    start unwinds through its clean-up (the drives end disabled); a later one only records."""
 
     def __init__(self):
         self.received: str | None = None
+        self.raising = True
         self._old = {}
 
     def __enter__(self):
@@ -637,7 +663,10 @@ class _Signals:
         return self
 
     def _handle(self, signum, frame):
+        first = self.received is None
         self.received = signal.Signals(signum).name
+        if self.raising and first:
+            raise KeyboardInterrupt(f"{self.received} during the start")
 
     def __exit__(self, *exc):
         for sig, old in self._old.items():
