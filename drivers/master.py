@@ -351,6 +351,8 @@ class SyncKeeper:
             delay_s = (slot - time.monotonic_ns()) / 1e9
             if delay_s > 0 and self._halt.wait(delay_s):
                 return
+            if self._until_ns is not None and slot >= self._until_ns:
+                return          # handed over while it waited for this slot
             grid.wait()
             self._drives.keep_traffic(self.beats_only)
 
