@@ -159,7 +159,7 @@ class _Trapezoid(NamedTuple):
 
 
 class _Profile(NamedTuple):
-    """The trapezoid a transition runs: its sign (+1: peak >= 0), length and shape."""
+    """A stretched transition's trapezoid: its sign (+1: peak >= 0), length and shape."""
     sign: float
     ticks: int
     shape: _Trapezoid
@@ -234,14 +234,15 @@ def plan_transition(v0: float, a0: float, v_target: float, a_lim: float,
     if sign * dv >= a_lim * dt * (1.0 - _FEASIBLE_MARGIN):
         kind = PlanKind.STRETCHED
         profile = _stretched_profile(v0, a0, v_target, a_lim, accel_ticks, period_s, sign)
+        sign, ticks, shape = profile.sign, profile.ticks, profile.shape
     else:
-        profile = _Profile(sign, accel_ticks, _trapezoid(sign * a0, sign * dv, a_lim, dt))
-        if not profile.shape.saturated:
+        ticks = accel_ticks
+        shape = _trapezoid(sign * a0, sign * dv, a_lim, dt)
+        if not shape.saturated:
             kind = PlanKind.NO_HOLD
         else:
             kind = PlanKind.EQ8 if a0 != 0.0 else PlanKind.EQ7
-    shape = profile.shape
-    peak = profile.sign * shape.peak_a
+    peak = sign * shape.peak_a
 
     pieces = []
     t, dp, v, a = 0.0, 0.0, v0, a0
@@ -258,7 +259,7 @@ def plan_transition(v0: float, a0: float, v_target: float, a_lim: float,
         t += dur
     if not pieces:      # only for differences at the edge of float range: nothing to move
         return _no_transition(v0, a0, v_target, a_lim)
-    return TransitionPlan(v0, a0, v_target, a_lim, profile.ticks, profile.ticks * period_s, kind, peak,
+    return TransitionPlan(v0, a0, v_target, a_lim, ticks, ticks * period_s, kind, peak,
                           shape.jerk, shape.t_ramp_up_s, shape.t_const_s, shape.t_ramp_down_s,
                           tuple(pieces), dp)
 
