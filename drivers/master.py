@@ -414,6 +414,7 @@ class CiA402Drives(Drives):
         self._quick_stop_tick: int | None = None
         self._quick_stop_seen: list[int | None] = [None] * len(self.scales)
         self.stop_report: StopReport | None = None   # how the last disable ended
+        self.configure_counts: list[ConfigureCount] = []   # per drive, of the last configure()
         self._now = 0               # latest tick the loop gave us
         self.sync_tick = 0          # tick of the latest SYNC sent
         self._beating = False       # the master's heartbeat has started (the drives consume it)
@@ -481,8 +482,8 @@ class CiA402Drives(Drives):
         written and read back, then NMT OPERATIONAL."""
         with self._sdo_exchange():
             self._await_boot()
-            for i, sdo in enumerate(self.sdo):
-                configure_node(sdo, self._node_label(i), node_plan(self.cfg, i))
+            self.configure_counts = [configure_node(sdo, self._node_label(i), node_plan(self.cfg, i))
+                                     for i, sdo in enumerate(self.sdo)]
             for node in self.nodes:
                 node.nmt.state = "OPERATIONAL"
         self._configured = True
@@ -927,6 +928,8 @@ class CiA402Drives(Drives):
                 except can.CanError as exc:
                     problem = str(exc)
                     self._sync_slot()
+            if self.peer is not None:
+                self.peer.service(tick)          # stepped: the drive acts on it now
             out[i] = (f"no disabled state within drives.state_timeout_s = {limit_s:g} s; "
                       + ("NMT stop sent (the drive's 0x6007 reaction applies)" if problem is None
                          else f"NMT stop could not be sent either: {problem}"))
@@ -963,6 +966,8 @@ class CiA402Drives(Drives):
                 self._send_nmt(NMT_STOP, s.node_id)
             except can.CanError as exc:
                 logger.error("node %d: NMT stop could not be sent at close: %s", s.node_id, exc)
+        if self.peer is not None:
+            self.peer.service(self.sync_tick)    # stepped: the drives act on it now
 
 
 def _enabled(statusword: int) -> bool:
