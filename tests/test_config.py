@@ -294,3 +294,48 @@ def test_simulator_on_loop_cpu(raw):
     assert off.loop.realtime.simulator_on_loop_cpu is False
     _refused(raw, lambda d: d["loop"]["realtime"].__setitem__("simulator_on_loop_cpu", "yes"),
              "'loop.realtime.simulator_on_loop_cpu'", "expected true or false")
+
+
+# --------------------------------------------------------------------------- drives: bring-up keys
+def test_shipped_drives_bring_up_keys():
+    d = C.load_config().drives
+    assert (d.boot_timeout_s, d.sdo_retries, d.state_timeout_s) == (5.0, 2, 2.0)
+    assert (d.fault_reset_on_start, d.demand_latency_syncs, d.identity) == (False, 1, None)
+
+
+def test_drives_bring_up_keys_default_when_absent(raw):
+    def drop(d):
+        for key in ("boot_timeout_s", "sdo_retries", "state_timeout_s", "fault_reset_on_start",
+                    "demand_latency_syncs"):
+            d["drives"].pop(key, None)
+
+    d = _parsed(raw, drop).drives
+    assert d.boot_timeout_s >= 5.0 and d.state_timeout_s >= 2.0
+    assert (d.sdo_retries, d.fault_reset_on_start, d.demand_latency_syncs, d.identity) == (2, False, 1, None)
+
+
+def test_drives_identity_is_read_as_unsigned_32_bit_numbers(raw):
+    d = _parsed(raw, lambda d: d["drives"].update(identity={"vendor_id": 0x9A, "product_code": 0x30924}))
+    assert d.drives.identity == C.DriveIdentity(0x9A, 0x30924)
+
+
+@pytest.mark.parametrize("key,value,says", [
+    ("boot_timeout_s", 0, "a number > 0"),
+    ("boot_timeout_s", "5 s", "expected a number"),
+    ("sdo_retries", -1, "an integer >= 0"),
+    ("sdo_retries", 11, "an integer in 0..10"),
+    ("sdo_retries", 1.5, "an integer"),
+    ("state_timeout_s", -2.0, "a number > 0"),
+    ("fault_reset_on_start", "yes", "true or false"),
+    ("demand_latency_syncs", 33, "an integer in 0..32"),
+    ("demand_latency_syncs", -1, "an integer >= 0"),
+    ("identity", [1, 2], "a mapping (section)"),
+    ("identity", {"vendor_id": 1}, "'drives.identity.product_code' is missing"),
+    ("identity", {"vendor_id": 1, "product_code": 2, "revision": 3}, "unknown key 'drives.identity.revision'"),
+    ("identity", {"vendor_id": -1, "product_code": 2}, "an integer >= 0"),
+    ("identity", {"vendor_id": 0x100000000, "product_code": 2}, "an unsigned 32-bit integer"),
+])
+def test_drives_bring_up_keys_refused_naming_the_key(raw, key, value, says):
+    _refused(raw, lambda d: d["drives"].__setitem__(key, value), says)
+    if key != "identity":
+        _refused(raw, lambda d: d["drives"].__setitem__(key, value), f"drives.{key}")
