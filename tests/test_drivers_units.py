@@ -11,7 +11,13 @@ from hypothesis import strategies as st
 from athena_hil.config import ConfigError, load_config
 from athena_hil.drivers.base import DriveError, DriveEventKind, SetpointRefused
 from athena_hil.drivers.busload import bus_load, config_bus_load, feedback_divisor, frame_bits_worst_case
-from athena_hil.drivers.configuration import interpolation_period_encoding, sdo_configuration
+from athena_hil.drivers.configuration import (
+    PdoSetup,
+    SdoWrite,
+    interpolation_period_encoding,
+    node_plan,
+    sdo_configuration,
+)
 from athena_hil.drivers.constants import STARTUP_OBJECTS
 from athena_hil.drivers.faults import (
     BUS_FAULT_KINDS,
@@ -24,6 +30,7 @@ from athena_hil.drivers.faults import (
     parse_fault_for_config,
 )
 from athena_hil.drivers.ideal import IdealDrives
+from athena_hil.drivers.master import NodeStop, StopReport, SyncGrid
 from athena_hil.drivers.states import PowerState, power_state
 from athena_hil.drivers.units import INT32_MAX, INT32_MIN, AxisScale
 
@@ -307,6 +314,55 @@ def test_fault_time_warning_after_the_end_of_the_run():
 def test_ideal_drives_refuse_a_fault_they_do_not_model():
     with pytest.raises(FaultSpecError, match="fault tpdo_delay@0.05:1=3: tpdo_delay is not modelled by IdealDrives"):
         IdealDrives(CFG, faults=[FaultSpec("tpdo_delay", 5, 1, 3)])
+
+
+# --------------------------------------------------------------------------- the master's plan and records
+def test_the_plan_invalidates_every_pdo_it_does_not_use():
+    plan = node_plan(CFG, 1)                       # node 2, no velocity PDOs
+    by_label = {p.label: p for p in plan.pdos}
+    assert sorted(by_label) == ["RPDO1", "RPDO2", "RPDO3", "RPDO4", "TPDO1", "TPDO2", "TPDO3", "TPDO4"]
+    assert [label for label, p in sorted(by_label.items()) if p.used] == ["RPDO1", "TPDO1"]
+    # The predefined connection set's identifiers, also for those it only invalidates.
+    assert [by_label[f"TPDO{k}"].cob_id for k in (1, 2, 3, 4)] == [0x182, 0x282, 0x382, 0x482]
+    assert [by_label[f"RPDO{k}"].cob_id for k in (1, 2, 3, 4)] == [0x202, 0x302, 0x402, 0x502]
+    assert plan.writes[-1].index == 0x1017 and plan.identity is None
+
+
+def test_the_bits_a_device_decides_are_kept():
+    tpdo = PdoSetup("TPDO1", 0x1800, 0x181, (0x60410010,), 1, True)
+    assert tpdo.cob_wanted(0xC0000181) == 0x40000181      # no RTR (bit 30) kept, valid
+    assert tpdo.cob_wanted(0x80000181) == 0x181
+    sync = SdoWrite(0x1005, None, 0x80, "COB-ID SYNC", keep_bits=0x80000000)
+    assert sync.wanted(0x80000080) == 0x80000080 and sync.wanted(0x40000080) == 0x80
+    assert sync.wanted(None) == 0x80
+    assert SdoWrite(0x60C2, 2, -3, "interpolation time index").wanted(5) == -3
+
+
+def test_sync_grid_slots_are_a_fixed_grid():
+    grid = SyncGrid(0.01)
+    assert grid.slot_at_or_after(123) == 123                 # no SYNC yet: as asked
+    grid.sent_at(1_000_000_000)
+    assert grid.next_ns == 1_010_000_000
+    assert grid.slot_at_or_after(1_000_000_001) == 1_010_000_000
+    assert grid.slot_at_or_after(1_010_000_000) == 1_010_000_000
+    assert grid.slot_at_or_after(1_010_000_001) == 1_020_000_000
+    assert grid.slot_at_or_after(1_055_000_000) == 1_060_000_000
+
+
+def test_stop_report_says_which_drives_are_not_confirmed_disabled():
+    ok = NodeStop(1, "q1", True, "READY TO SWITCH ON (statusword 0x0231)", 2, None, None)
+    bad = NodeStop(2, "q2", False, "OPERATION ENABLED (statusword 0x1237)", 200,
+                   "no disabled state within drives.state_timeout_s = 2 s; NMT stop sent", 5)
+    assert StopReport((ok,), None).describe() == \
+        "every drive disabled, confirmed by statusword (nodes 1)"
+    report = StopReport((ok, bad), 4)
+    assert not report.all_confirmed and report.unconfirmed == (bad,)
+    assert report.describe() == ("node 2 (q2) NOT confirmed disabled: last OPERATION ENABLED "
+                                 "(statusword 0x1237); no disabled state within "
+                                 "drives.state_timeout_s = 2 s; NMT stop sent")
+    assert report.as_json()["nodes"][1] == {
+        "node_id": 2, "axis": "q2", "confirmed": False, "state": bad.state, "syncs": 200,
+        "escalation": bad.escalation, "quick_stop_tick": 5}
 
 
 # --------------------------------------------------------------------------- module boundaries
