@@ -416,6 +416,9 @@ def _start_drives(args, plan: RunPlan, out: Path):
     except DriveError as exc:
         closer()
         raise StartRefused(f"drive start-up failed: {exc}", "drive") from None
+    except BaseException:       # a signal during the start: the drives disabled, the bus closed
+        closer()
+        raise
     return drives, closer, q_meas, can_log
 
 
