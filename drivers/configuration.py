@@ -24,7 +24,7 @@ imports :mod:`.base`, :mod:`.busload`, :mod:`.constants` and :mod:`.units`.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol, Sequence
+from typing import Protocol
 
 from .base import DriveError, SetpointRefused
 from .busload import config_feedback_divisor

@@ -373,110 +373,11 @@ class SyncKeeper:
         self._thread = None
 
 
-# --------------------------------------------------------------------------- the master
-class CiA402Drives(Drives):
-    """Four CiA 402 drives in CSP on one CAN bus (see the module docstring)."""
+# --------------------------------------------------------------------------- bring-up
+class _BringUp:
+    """The start-up of :class:`CiA402Drives`: every node up, configured, enabled (a mixin:
+    its state and its cyclic path are the master's)."""
 
-    def __init__(self, cfg, bus: can.BusABC, *, peer: SteppedPeer | None = None,
-                 own_bus: bool = False, eds_path: Path = EDS_PATH):
-        self.cfg = cfg
-        self.bus = bus
-        self.peer = peer
-        self._own_bus = own_bus
-        d = cfg.drives
-        self.t_s = cfg.timing.setpoint_period_s
-        self.scales = axis_scales(cfg)
-        self.n_feedback = config_feedback_divisor(cfg)
-        self.velocity_feedforward = d.velocity_feedforward
-        self.velocity_feedback = d.velocity_feedback
-        self.state_timeout_syncs = max(1, math.ceil(d.state_timeout_s / self.t_s - 1e-9))
-        self.monitor = DriveMonitor(self.scales, d.following_error_window, self.t_s,
-                                    self.n_feedback, d.heartbeat_producer_s,
-                                    demand_latency_syncs=d.demand_latency_syncs)
-        self.counters = dict.fromkeys(_COUNTERS, 0)
-        self.unexpected_by_id: dict[int, int] = {}
-        self.network = canopen.Network(bus)
-        self._booted = [threading.Event() for _ in self.scales]
-        self.nodes = [self._add_node(i, eds_path) for i in range(len(self.scales))]
-        self.sdo = [NodeSdo(node, d.sdo_timeout_s, d.sdo_retries, self.counters)
-                    for node in self.nodes]
-        self._build_frames()
-        self._dispatch = self._dispatch_table()
-        self.realtime = peer is None   # no stepped peer: the master paces its own SYNCs
-        self.grid = SyncGrid(self.t_s)
-        self.keeper = SyncKeeper(self)
-        self._keeper_errors: list[str] = []
-        self._controlword = CW_DISABLE_VOLTAGE
-        self._targets_counts = [0] * len(self.scales)
-        self._velocity_counts = [0] * len(self.scales)
-        self._feedback_counts: list[int | None] = [None] * len(self.scales)
-        self._feedback_seen = [0] * len(self.scales)
-        self._quick_stop_tick: int | None = None
-        self._quick_stop_seen: list[int | None] = [None] * len(self.scales)
-        self.stop_report: StopReport | None = None   # how the last disable ended
-        self.configure_counts: list[ConfigureCount] = []   # per drive, of the last configure()
-        self._now = 0               # latest tick the loop gave us
-        self.sync_tick = 0          # tick of the latest SYNC sent
-        self._beating = False       # the master's heartbeat has started (the drives consume it)
-        self._configured = False
-        self._closed = False
-
-    def _add_node(self, i: int, eds_path: Path) -> canopen.RemoteNode:
-        """The canopen node of axis ``i``: SDO client, heartbeat and EMCY decoding."""
-        node_id = self.scales[i].node_id
-        node = canopen.RemoteNode(node_id, canopen.import_od(str(eds_path), node_id))
-        self.network.add_node(node)
-        node.nmt.add_heartbeat_callback(lambda state: self._on_heartbeat_state(i, state))
-        node.emcy.add_callback(lambda entry: self._on_emcy_entry(i, entry))
-        return node
-
-    def _build_frames(self) -> None:
-        """The cyclic frames, built once and packed in place every cycle; the master's own
-        heartbeat (which the drives consume, 0x1016) every m-th cycle."""
-        def frame(cob_id: int, size: int) -> can.Message:
-            return can.Message(arbitration_id=cob_id, data=bytearray(size), is_extended_id=False)
-
-        self._rpdo1 = [frame(COB_RPDO1 + s.node_id, _RPDO1.size) for s in self.scales]
-        self._rpdo2 = [frame(COB_RPDO2 + s.node_id, _I32.size) for s in self.scales]
-        self._sync = can.Message(arbitration_id=COB_SYNC, data=b"", is_extended_id=False)
-        d = self.cfg.drives
-        self.heartbeat_every = master_heartbeat_every(d.heartbeat_producer_s, self.t_s)
-        if not self.heartbeat_every * self.t_s < d.master_heartbeat_timeout_s:
-            raise DriveError(
-                f"drives.master_heartbeat_timeout_s = {d.master_heartbeat_timeout_s} s: the master "
-                f"beats every {self.heartbeat_every} x t_s = {self.heartbeat_every * self.t_s:g} s, "
-                "so the drives would quick-stop between two beats; expected a longer timeout")
-        self._heartbeat = can.Message(arbitration_id=COB_HEARTBEAT + d.master_node_id,
-                                      data=bytes([NMT_OPERATIONAL]), is_extended_id=False)
-        self._since_beat = self.heartbeat_every - 1  # cycles since the last beat: due at once
-
-    def _dispatch_table(self) -> dict[int, tuple[Callable[[int, can.Message], None], int]]:
-        """CAN id -> (handler, axis index) of every frame the drives may send."""
-        table = {}
-        for i, s in enumerate(self.scales):
-            table[COB_TPDO1 + s.node_id] = (self._on_tpdo1, i)
-            if self.velocity_feedback:
-                table[COB_TPDO2 + s.node_id] = (self._on_tpdo2, i)
-            table[COB_HEARTBEAT + s.node_id] = (self._on_canopen_frame, i)
-            table[COB_EMCY + s.node_id] = (self._on_canopen_frame, i)
-        return table
-
-    @classmethod
-    def from_config(cls, cfg) -> "CiA402Drives":
-        """Open the bus of ``cfg.bus`` (any python-can interface) and own it."""
-        try:
-            bus = can.Bus(interface=cfg.bus.interface, channel=cfg.bus.channel,
-                          bitrate=cfg.bus.bitrate)
-        except (can.CanError, OSError, ValueError, ImportError) as exc:
-            raise DriveError(f"cannot open CAN bus interface {cfg.bus.interface!r} channel "
-                             f"{cfg.bus.channel!r} at {cfg.bus.bitrate} bit/s: {exc}") from None
-        return cls(cfg, bus, own_bus=True)
-
-    def _node_label(self, i: int) -> str:
-        s = self.scales[i]
-        return f"node {s.node_id} ({s.axis})"
-
-    # ------------------------------------------------------------------ start-up
     def configure(self) -> None:
         """Every node up (boot-up or SDO answer), its configuration read before it is
         written and read back, then NMT OPERATIONAL."""
@@ -653,6 +554,235 @@ class CiA402Drives(Drives):
         return (f"{self._node_label(i)}: still {describe_statusword(statusword)} "
                 f"{steps * self.t_s:.3g} s after controlword 0x{word:02X}, expected {expected} "
                 f"(drives.state_timeout_s = {self.cfg.drives.state_timeout_s:g} s)")
+
+
+# --------------------------------------------------------------------------- stops
+class _Stops:
+    """The stops of :class:`CiA402Drives`: quick stop, the disable confirmed by statusword and
+    its escalation, the clean exit (a mixin: its state and its cyclic path are the master's)."""
+
+    def quick_stop(self) -> None:
+        """Controlword 0x02 to every drive with an immediate SYNC (synchronous RPDOs act on
+        SYNC); the drives ramp down on 0x6085 and hold in QUICK STOP ACTIVE (0x605A = 6).
+        Every later write repeats it; the feedback confirms it (:attr:`stop_report`)."""
+        if self.keeper.running:
+            self._take_over_from_keeper(self.sync_tick)
+        self.monitor.set_expect_enabled(False)
+        self._controlword = CW_QUICK_STOP
+        if self._quick_stop_tick is None:
+            self._quick_stop_tick = self.sync_tick
+            self._quick_stop_seen = [None] * len(self.scales)
+        self._send_cycle(self.sync_tick, [CW_QUICK_STOP] * len(self.scales))
+        if self.realtime:
+            self.grid.sent_at(time.monotonic_ns())
+
+    def disable(self) -> None:
+        """Power stage off on every drive, on the SYNC grid and confirmed by statusword: 0x06
+        (shutdown -> READY TO SWITCH ON) from OPERATION ENABLED or SWITCHED ON, 0x00 (disable
+        voltage -> SWITCH ON DISABLED) from QUICK STOP ACTIVE (the only way out of it in CiA
+        402) and elsewhere.  The command is repeated every SYNC (a refused or lost frame is
+        retried) until each drive reports a disabled state, at most drives.state_timeout_s;
+        a drive that does not gets NMT stop.  :attr:`stop_report` says how each ended."""
+        self.keeper.stop()
+        self.stop_report = self._disable_confirmed(self.sync_tick + 1)
+        if self.realtime and self._beating and not self._closed:
+            self.keeper.start(beats_only=True)    # the drives consume the heartbeat until close()
+
+    def _disable_confirmed(self, tick: int) -> StopReport:
+        """The disable command every SYNC until each drive confirms it; NMT stop for those
+        that do not within state_timeout_s."""
+        self.monitor.set_expect_enabled(False)
+        self._controlword = CW_DISABLE_VOLTAGE
+        n = len(self.scales)
+        seen_at: list[int] | None = None     # feedback counts when the first command went out
+        words = [CW_DISABLE_VOLTAGE] * n
+        confirmed_after: list[int | None] = [None] * n
+        syncs = 0
+        for step in range(self.state_timeout_syncs + 2):
+            self._sync_slot()
+            for i, a in enumerate(self.monitor.axes):
+                if confirmed_after[i] is not None:
+                    continue
+                state = power_state(a.statusword)
+                # Confirmed by a statusword the drive sent after it was given the command.
+                if seen_at is not None and self._feedback_seen[i] > seen_at[i] and state in DISABLED_STATES:
+                    confirmed_after[i] = syncs
+                else:
+                    words[i] = _disable_word(state)
+            if all(c is not None for c in confirmed_after) or step > self.state_timeout_syncs:
+                break
+            if self._send_cycle(tick + syncs, words):
+                syncs += 1
+                if seen_at is None:
+                    seen_at = list(self._feedback_seen)
+        escalations = self._escalate([i for i in range(n) if confirmed_after[i] is None], tick + syncs)
+        return StopReport(tuple(
+            NodeStop(s.node_id, s.axis, confirmed_after[i] is not None,
+                     describe_statusword(self.monitor.axes[i].statusword),
+                     syncs if confirmed_after[i] is None else confirmed_after[i],
+                     escalations.get(i), self._quick_stop_seen[i])
+            for i, s in enumerate(self.scales)), self._quick_stop_tick)
+
+    def _escalate(self, unconfirmed: Sequence[int], tick: int) -> dict[int, str]:
+        """NMT stop to each drive whose disable stayed unconfirmed: CiA 402 applies its 0x6007
+        abort connection reaction (here quick stop), which needs no PDO; a refused frame is
+        tried again in the next slots."""
+        out = {}
+        limit_s = self.cfg.drives.state_timeout_s
+        for i in unconfirmed:
+            problem = None
+            for _ in range(NMT_STOP_ATTEMPTS):
+                try:
+                    self._send_nmt(NMT_STOP, self.scales[i].node_id)
+                    problem = None
+                    break
+                except can.CanError as exc:
+                    problem = str(exc)
+                    self._sync_slot()
+            if self.peer is not None:
+                self.peer.service(tick)          # stepped: the drive acts on it now
+            out[i] = (f"no disabled state within drives.state_timeout_s = {limit_s:g} s; "
+                      + ("NMT stop sent (the drive's 0x6007 reaction applies)" if problem is None
+                         else f"NMT stop could not be sent either: {problem}"))
+            logger.error("%s: %s", self._node_label(i), out[i])
+        return out
+
+    def _send_nmt(self, command: int, node_id: int) -> None:
+        self.bus.send(can.Message(arbitration_id=COB_NMT, data=bytes([command, node_id]),
+                                  is_extended_id=False))
+        self.counters["frames_sent"] += 1
+
+    def close(self) -> None:
+        """Disable (confirmed) if still enabled, NMT stop to every drive, then release the bus.
+        Safe to call twice."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self.keeper.stop()
+            if self._configured and self._controlword in (CW_ENABLE_OPERATION, CW_QUICK_STOP):
+                self.stop_report = self._disable_confirmed(self.sync_tick + 1)
+            if self._configured:
+                self._stop_nodes()
+        finally:
+            if self._own_bus:
+                self.bus.shutdown()
+
+    def _stop_nodes(self) -> None:
+        """NMT stop to every drive: no more PDO, and no EMCY, once the master's heartbeat ends
+        (CiA 301: EMCY is not sent in STOPPED); a disabled drive stays disabled under its
+        0x6007 reaction.  The next start sends NMT enter PRE-OPERATIONAL first."""
+        for s in self.scales:
+            try:
+                self._send_nmt(NMT_STOP, s.node_id)
+            except can.CanError as exc:
+                logger.error("node %d: NMT stop could not be sent at close: %s", s.node_id, exc)
+        if self.peer is not None:
+            self.peer.service(self.sync_tick)    # stepped: the drives act on it now
+
+
+# --------------------------------------------------------------------------- the master
+class CiA402Drives(_BringUp, _Stops, Drives):
+    """Four CiA 402 drives in CSP on one CAN bus (see the module docstring)."""
+
+    def __init__(self, cfg, bus: can.BusABC, *, peer: SteppedPeer | None = None,
+                 own_bus: bool = False, eds_path: Path = EDS_PATH):
+        self.cfg = cfg
+        self.bus = bus
+        self.peer = peer
+        self._own_bus = own_bus
+        d = cfg.drives
+        self.t_s = cfg.timing.setpoint_period_s
+        self.scales = axis_scales(cfg)
+        self.n_feedback = config_feedback_divisor(cfg)
+        self.velocity_feedforward = d.velocity_feedforward
+        self.velocity_feedback = d.velocity_feedback
+        self.state_timeout_syncs = max(1, math.ceil(d.state_timeout_s / self.t_s - 1e-9))
+        self.monitor = DriveMonitor(self.scales, d.following_error_window, self.t_s,
+                                    self.n_feedback, d.heartbeat_producer_s,
+                                    demand_latency_syncs=d.demand_latency_syncs)
+        self.counters = dict.fromkeys(_COUNTERS, 0)
+        self.unexpected_by_id: dict[int, int] = {}
+        self.network = canopen.Network(bus)
+        self._booted = [threading.Event() for _ in self.scales]
+        self.nodes = [self._add_node(i, eds_path) for i in range(len(self.scales))]
+        self.sdo = [NodeSdo(node, d.sdo_timeout_s, d.sdo_retries, self.counters)
+                    for node in self.nodes]
+        self._build_frames()
+        self._dispatch = self._dispatch_table()
+        self.realtime = peer is None   # no stepped peer: the master paces its own SYNCs
+        self.grid = SyncGrid(self.t_s)
+        self.keeper = SyncKeeper(self)
+        self._keeper_errors: list[str] = []
+        self._controlword = CW_DISABLE_VOLTAGE
+        self._targets_counts = [0] * len(self.scales)
+        self._velocity_counts = [0] * len(self.scales)
+        self._feedback_counts: list[int | None] = [None] * len(self.scales)
+        self._feedback_seen = [0] * len(self.scales)
+        self._quick_stop_tick: int | None = None
+        self._quick_stop_seen: list[int | None] = [None] * len(self.scales)
+        self.stop_report: StopReport | None = None   # how the last disable ended
+        self.configure_counts: list[ConfigureCount] = []   # per drive, of the last configure()
+        self._now = 0               # latest tick the loop gave us
+        self.sync_tick = 0          # tick of the latest SYNC sent
+        self._beating = False       # the master's heartbeat has started (the drives consume it)
+        self._configured = False
+        self._closed = False
+
+    def _add_node(self, i: int, eds_path: Path) -> canopen.RemoteNode:
+        """The canopen node of axis ``i``: SDO client, heartbeat and EMCY decoding."""
+        node_id = self.scales[i].node_id
+        node = canopen.RemoteNode(node_id, canopen.import_od(str(eds_path), node_id))
+        self.network.add_node(node)
+        node.nmt.add_heartbeat_callback(lambda state: self._on_heartbeat_state(i, state))
+        node.emcy.add_callback(lambda entry: self._on_emcy_entry(i, entry))
+        return node
+
+    def _build_frames(self) -> None:
+        """The cyclic frames, built once and packed in place every cycle; the master's own
+        heartbeat (which the drives consume, 0x1016) every m-th cycle."""
+        def frame(cob_id: int, size: int) -> can.Message:
+            return can.Message(arbitration_id=cob_id, data=bytearray(size), is_extended_id=False)
+
+        self._rpdo1 = [frame(COB_RPDO1 + s.node_id, _RPDO1.size) for s in self.scales]
+        self._rpdo2 = [frame(COB_RPDO2 + s.node_id, _I32.size) for s in self.scales]
+        self._sync = can.Message(arbitration_id=COB_SYNC, data=b"", is_extended_id=False)
+        d = self.cfg.drives
+        self.heartbeat_every = master_heartbeat_every(d.heartbeat_producer_s, self.t_s)
+        if not self.heartbeat_every * self.t_s < d.master_heartbeat_timeout_s:
+            raise DriveError(
+                f"drives.master_heartbeat_timeout_s = {d.master_heartbeat_timeout_s} s: the master "
+                f"beats every {self.heartbeat_every} x t_s = {self.heartbeat_every * self.t_s:g} s, "
+                "so the drives would quick-stop between two beats; expected a longer timeout")
+        self._heartbeat = can.Message(arbitration_id=COB_HEARTBEAT + d.master_node_id,
+                                      data=bytes([NMT_OPERATIONAL]), is_extended_id=False)
+        self._since_beat = self.heartbeat_every - 1  # cycles since the last beat: due at once
+
+    def _dispatch_table(self) -> dict[int, tuple[Callable[[int, can.Message], None], int]]:
+        """CAN id -> (handler, axis index) of every frame the drives may send."""
+        table = {}
+        for i, s in enumerate(self.scales):
+            table[COB_TPDO1 + s.node_id] = (self._on_tpdo1, i)
+            if self.velocity_feedback:
+                table[COB_TPDO2 + s.node_id] = (self._on_tpdo2, i)
+            table[COB_HEARTBEAT + s.node_id] = (self._on_canopen_frame, i)
+            table[COB_EMCY + s.node_id] = (self._on_canopen_frame, i)
+        return table
+
+    @classmethod
+    def from_config(cls, cfg) -> "CiA402Drives":
+        """Open the bus of ``cfg.bus`` (any python-can interface) and own it."""
+        try:
+            bus = can.Bus(interface=cfg.bus.interface, channel=cfg.bus.channel,
+                          bitrate=cfg.bus.bitrate)
+        except (can.CanError, OSError, ValueError, ImportError) as exc:
+            raise DriveError(f"cannot open CAN bus interface {cfg.bus.interface!r} channel "
+                             f"{cfg.bus.channel!r} at {cfg.bus.bitrate} bit/s: {exc}") from None
+        return cls(cfg, bus, own_bus=True)
+
+    def _node_label(self, i: int) -> str:
+        s = self.scales[i]
+        return f"node {s.node_id} ({s.axis})"
 
     # ------------------------------------------------------------------ cyclic path
     def write(self, tick: int, q: Sequence[float], dq: Sequence[float] | None = None) -> None:
@@ -848,126 +978,6 @@ class CiA402Drives(Drives):
     def _on_emcy_entry(self, i: int, entry) -> None:
         self.counters["emcy_received"] += 1
         self.monitor.on_emcy(i, self._now, entry.code, entry.register, entry.get_desc())
-
-    # ------------------------------------------------------------------ stop
-    def quick_stop(self) -> None:
-        """Controlword 0x02 to every drive with an immediate SYNC (synchronous RPDOs act on
-        SYNC); the drives ramp down on 0x6085 and hold in QUICK STOP ACTIVE (0x605A = 6).
-        Every later write repeats it; the feedback confirms it (:attr:`stop_report`)."""
-        if self.keeper.running:
-            self._take_over_from_keeper(self.sync_tick)
-        self.monitor.set_expect_enabled(False)
-        self._controlword = CW_QUICK_STOP
-        if self._quick_stop_tick is None:
-            self._quick_stop_tick = self.sync_tick
-            self._quick_stop_seen = [None] * len(self.scales)
-        self._send_cycle(self.sync_tick, [CW_QUICK_STOP] * len(self.scales))
-        if self.realtime:
-            self.grid.sent_at(time.monotonic_ns())
-
-    def disable(self) -> None:
-        """Power stage off on every drive, on the SYNC grid and confirmed by statusword: 0x06
-        (shutdown -> READY TO SWITCH ON) from OPERATION ENABLED or SWITCHED ON, 0x00 (disable
-        voltage -> SWITCH ON DISABLED) from QUICK STOP ACTIVE (the only way out of it in CiA
-        402) and elsewhere.  The command is repeated every SYNC (a refused or lost frame is
-        retried) until each drive reports a disabled state, at most drives.state_timeout_s;
-        a drive that does not gets NMT stop.  :attr:`stop_report` says how each ended."""
-        self.keeper.stop()
-        self.stop_report = self._disable_confirmed(self.sync_tick + 1)
-        if self.realtime and self._beating and not self._closed:
-            self.keeper.start(beats_only=True)    # the drives consume the heartbeat until close()
-
-    def _disable_confirmed(self, tick: int) -> StopReport:
-        """The disable command every SYNC until each drive confirms it; NMT stop for those
-        that do not within state_timeout_s."""
-        self.monitor.set_expect_enabled(False)
-        self._controlword = CW_DISABLE_VOLTAGE
-        n = len(self.scales)
-        seen_at: list[int] | None = None     # feedback counts when the first command went out
-        words = [CW_DISABLE_VOLTAGE] * n
-        confirmed_after: list[int | None] = [None] * n
-        syncs = 0
-        for step in range(self.state_timeout_syncs + 2):
-            self._sync_slot()
-            for i, a in enumerate(self.monitor.axes):
-                if confirmed_after[i] is not None:
-                    continue
-                state = power_state(a.statusword)
-                # Confirmed by a statusword the drive sent after it was given the command.
-                if seen_at is not None and self._feedback_seen[i] > seen_at[i] and state in DISABLED_STATES:
-                    confirmed_after[i] = syncs
-                else:
-                    words[i] = _disable_word(state)
-            if all(c is not None for c in confirmed_after) or step > self.state_timeout_syncs:
-                break
-            if self._send_cycle(tick + syncs, words):
-                syncs += 1
-                if seen_at is None:
-                    seen_at = list(self._feedback_seen)
-        escalations = self._escalate([i for i in range(n) if confirmed_after[i] is None], tick + syncs)
-        return StopReport(tuple(
-            NodeStop(s.node_id, s.axis, confirmed_after[i] is not None,
-                     describe_statusword(self.monitor.axes[i].statusword),
-                     syncs if confirmed_after[i] is None else confirmed_after[i],
-                     escalations.get(i), self._quick_stop_seen[i])
-            for i, s in enumerate(self.scales)), self._quick_stop_tick)
-
-    def _escalate(self, unconfirmed: Sequence[int], tick: int) -> dict[int, str]:
-        """NMT stop to each drive whose disable stayed unconfirmed: CiA 402 applies its 0x6007
-        abort connection reaction (here quick stop), which needs no PDO; a refused frame is
-        tried again in the next slots."""
-        out = {}
-        limit_s = self.cfg.drives.state_timeout_s
-        for i in unconfirmed:
-            problem = None
-            for _ in range(NMT_STOP_ATTEMPTS):
-                try:
-                    self._send_nmt(NMT_STOP, self.scales[i].node_id)
-                    problem = None
-                    break
-                except can.CanError as exc:
-                    problem = str(exc)
-                    self._sync_slot()
-            if self.peer is not None:
-                self.peer.service(tick)          # stepped: the drive acts on it now
-            out[i] = (f"no disabled state within drives.state_timeout_s = {limit_s:g} s; "
-                      + ("NMT stop sent (the drive's 0x6007 reaction applies)" if problem is None
-                         else f"NMT stop could not be sent either: {problem}"))
-            logger.error("%s: %s", self._node_label(i), out[i])
-        return out
-
-    def _send_nmt(self, command: int, node_id: int) -> None:
-        self.bus.send(can.Message(arbitration_id=COB_NMT, data=bytes([command, node_id]),
-                                  is_extended_id=False))
-        self.counters["frames_sent"] += 1
-
-    def close(self) -> None:
-        """Disable (confirmed) if still enabled, NMT stop to every drive, then release the bus.
-        Safe to call twice."""
-        if self._closed:
-            return
-        self._closed = True
-        try:
-            self.keeper.stop()
-            if self._configured and self._controlword in (CW_ENABLE_OPERATION, CW_QUICK_STOP):
-                self.stop_report = self._disable_confirmed(self.sync_tick + 1)
-            if self._configured:
-                self._stop_nodes()
-        finally:
-            if self._own_bus:
-                self.bus.shutdown()
-
-    def _stop_nodes(self) -> None:
-        """NMT stop to every drive: no more PDO, and no EMCY, once the master's heartbeat ends
-        (CiA 301: EMCY is not sent in STOPPED); a disabled drive stays disabled under its
-        0x6007 reaction.  The next start sends NMT enter PRE-OPERATIONAL first."""
-        for s in self.scales:
-            try:
-                self._send_nmt(NMT_STOP, s.node_id)
-            except can.CanError as exc:
-                logger.error("node %d: NMT stop could not be sent at close: %s", s.node_id, exc)
-        if self.peer is not None:
-            self.peer.service(self.sync_tick)    # stepped: the drives act on it now
 
 
 def _enabled(statusword: int) -> bool:
