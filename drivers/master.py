@@ -491,8 +491,11 @@ class _BringUp:
                                        for i, code in zip(faulted, self._fault_codes(faulted), strict=True))
                              + "; athena-hil run --fault-reset (or drives.fault_reset_on_start: "
                                "true) resets it")
+        # A drive still initialising (NOT READY TO SWITCH ON) may not report bit 9 yet: the
+        # walk's transition timeout names it if it never does.
         local = [i for i, a in enumerate(self.monitor.axes)
-                 if i not in faulted and not a.statusword & SW_REMOTE]
+                 if i not in faulted and not a.statusword & SW_REMOTE
+                 and power_state(a.statusword) not in (None, PowerState.NOT_READY_TO_SWITCH_ON)]
         if local:
             raise DriveError("; ".join(
                 f"{self._node_label(i)}: statusword 0x{self.monitor.axes[i].statusword:04X} has "
@@ -551,9 +554,10 @@ class _BringUp:
         expected = EXPECTED_AFTER.get(word, "a state change")
         if power_state(statusword) is PowerState.OPERATION_ENABLED:
             expected = "statusword bit 12 (drive follows the command value) = 1 in CSP"
+        local = "" if statusword & SW_REMOTE else "; its bit 9 (remote) is 0: under local control"
         return (f"{self._node_label(i)}: still {describe_statusword(statusword)} "
                 f"{steps * self.t_s:.3g} s after controlword 0x{word:02X}, expected {expected} "
-                f"(drives.state_timeout_s = {self.cfg.drives.state_timeout_s:g} s)")
+                f"(drives.state_timeout_s = {self.cfg.drives.state_timeout_s:g} s){local}")
 
 
 # --------------------------------------------------------------------------- stops
