@@ -377,7 +377,7 @@ GOOD = [0.0, 0, 0, 1, "0.1", "0", "0", "0", "ok"]
     (HEADER[:4] + ["in_y", "in_z"], [], r"line 1: missing column\(s\) in_x, in_twist"),
     (HEADER + ["tick"], [], r"line 1: column\(s\) tick appear more than once"),
     (HEADER, [], r"no data rows after the header"),
-    (HEADER, [GOOD, [0.01, 0, 1, 1, "0.1", "0"]], r"line 3: 6 field\(s\), the header has 9"),
+    (HEADER, [GOOD, [0.01, 0, 1, 1, "0.1", "0"]], r"line 3: 6 values, expected 9"),
     (HEADER, [GOOD, [0.01, 0, "1.5", 1, "0.1", "0", "0", "0", "ok"]],
      r"line 3: column 'tick': found '1.5', expected an integer"),
     (HEADER, [GOOD, [0.01, 0, 1, 1, "0.1", "zero", "0", "0", "ok"]],
@@ -407,7 +407,7 @@ def test_empty_missing_and_binary_replay_files(tmp_path):
     with pytest.raises(InputError, match="empty file, expected a header"):
         ReplayInput(tmp_path, 0.01)
     (tmp_path / "trajectory.csv").write_bytes(b"\xff\xfe\x00\x81tick\n")
-    with pytest.raises(InputError, match="not a CSV text file"):
+    with pytest.raises(InputError, match="not a text file"):
         ReplayInput(tmp_path, 0.01)
 
 

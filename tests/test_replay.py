@@ -1,6 +1,7 @@
-"""Truncated or corrupted run records: replay (``run --input replay``) and ``athena-hil stats``
-either read them up to their last whole line, or refuse them with one line naming the file
-and the problem (exit 2), never a traceback, and a refused replay starts nothing."""
+"""Replay of run records (``run --input replay``): a whole run is repeated to its last row, the
+stop at its end included; truncated or corrupted records are read by replay and ``athena-hil
+stats`` up to their last whole line, or refused with one line naming the file and the problem
+(exit 2), never a traceback, and a refused replay starts nothing."""
 
 from __future__ import annotations
 
@@ -12,7 +13,8 @@ from pathlib import Path
 import pytest
 
 from athena_hil.cli.main import EXIT_USAGE_ERROR, main
-from tests.e2e_helpers import rows, run_sim
+from athena_hil.shell.records import TrajectoryRow
+from tests.e2e_helpers import rows, run_sim, summary, write_scenario
 
 # What a run writes before its first cycle (run.py); a killed run keeps only this summary.
 START_KEYS = ("start_tip_mm", "start_q", "input", "mode", "config", "rate_hz",
@@ -79,7 +81,8 @@ BINARY = bytes(random.Random(7).randrange(256) for _ in range(4096))
 # damage -> (replay: None = replays, else the message), (stats: None = analysed, else the message)
 CASES = {
     "killed mid-line": (_killed, None, None),
-    "ragged row": (_ragged, "trajectory.csv: line 101: 35 field(s), the header has 36",
+    "ragged row": (_ragged, f"trajectory.csv: line 101: {len(TrajectoryRow._fields) - 1} values, "
+                            f"expected {len(TrajectoryRow._fields)}",
                    "timing.csv: line 101: 9 values, expected 10"),
     "missing columns": (lambda r: (_drop_column(r / "trajectory.csv", "in_x"),
                                    _drop_column(r / "timing.csv", "wake_ns")),
@@ -89,7 +92,7 @@ CASES = {
                     "timing.csv: not a run record: missing column(s) tick"),
     "empty files": (_both(b""), "trajectory.csv: empty file", "timing.csv: empty file"),
     "header only": (_header_only, "no data rows after the header", "no cycles recorded"),
-    "binary files": (_both(BINARY), "trajectory.csv: not a CSV text file",
+    "binary files": (_both(BINARY), "trajectory.csv: not a text file (binary or not UTF-8",
                      "timing.csv: not a text file (binary or not UTF-8"),
     "no summary.json": (lambda r: (r / "summary.json").unlink(), None,
                         "summary.json: file not found"),
@@ -156,3 +159,28 @@ def test_a_killed_run_is_read_up_to_its_last_whole_line(recorded, run, tmp_path,
     cols = ("q1_mm", "q2_mm", "q3_rad", "q4_rad")
     n = len(whole) - 2
     assert [[r[c] for c in cols] for r in replayed[:n]] == [[r[c] for c in cols] for r in whole[:n]]
+
+
+MOVING_AT_THE_END = [(0.1, (1.0, 0.0, 0.0)), (0.5, (0.0, -0.8, 0.3)), (1.3, (-0.3, 1.0, 0.0))]
+
+
+def test_a_run_still_moving_at_its_end_replays_to_its_last_row(tmp_path):
+    """The scenario ends at 1.5 s with the tip moving at full speed: the run's controlled stop
+    after its end is part of the record, and a replay without --duration repeats the run to
+    its last row, stop included: the same rows, setpoints and final tip, bit for bit."""
+    scenario = write_scenario(tmp_path / "moving.yaml", MOVING_AT_THE_END, duration_s=1.5)
+    original, replayed = tmp_path / "original", tmp_path / "replayed"
+    assert run_sim(original, "--scenario", str(scenario)) == 0
+    a = rows(original / "trajectory.csv")
+    stopping = [r for r in a if r["state"] == "STOPPING"]
+    assert stopping and int(stopping[0]["tick"]) == 150 and len(a) > 151   # moving when it ended
+    assert main(["run", "--sim", "--fast", "--input", "replay", "--replay", str(original),
+                 "--out", str(replayed)]) == 0
+    b = rows(replayed / "trajectory.csv")
+    assert len(b) == len(a)
+    cols = ("tick", "x_mm", "y_mm", "z_mm", "q1_mm", "q2_mm", "q3_rad", "q4_rad", "state", "sent")
+    assert [[r[c] for c in cols] for r in b] == [[r[c] for c in cols] for r in a]
+    sa, sb = summary(original), summary(replayed)
+    for key in ("cycles", "final_tip_mm", "final_q"):
+        assert sb[key] == sa[key], key
+    assert sb["stop_reason"] == sa["stop_reason"] == "stop_requested: scenario complete"

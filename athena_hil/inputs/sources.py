@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import abc
 import bisect
-import csv
 import importlib.resources
 import math
 from dataclasses import dataclass
@@ -26,6 +25,7 @@ from typing import Any, Callable
 
 from athena_hil.core.command import Deflection
 from athena_hil.inputs.scenario import Scenario, ScenarioError, deflection_at_tick, event_ticks, load_scenario
+from athena_hil.shell.recorder import RecorderError, read_csv_rows
 
 ZERO_DEFLECTION = Deflection(0.0, 0.0, 0.0, 0.0)
 
@@ -304,41 +304,48 @@ class SpaceMouseInput(InputSource):
 
 
 # --------------------------------------------------------------------------- replay
+# The watchdog states that end a run (a latched stop): the recording's stop starts at the first.
+_LATCHED_STATES = ("STOPPING", "STOPPED", "QUICK_STOP")
+
+
 @dataclass(frozen=True)
 class ReplayRecord:
-    """The sampled inputs of a recorded run: ticks where ``input_sampled`` was 1."""
+    """The sampled inputs of a recorded run: ticks where ``input_sampled`` was 1.
+
+    ``stop_tick`` is the tick at which a replay asks for its stop, so that it stops where
+    the recorded run did: the first row in a latched stop (``state`` STOPPING, STOPPED or
+    QUICK_STOP) if that row's targets were already zero (``scale`` 0: the stop was asked
+    for, or latched by an input or drive reason, before the tick's smoothing), the tick after
+    it otherwise (the joint checks latched it after the smoothing, which the replay repeats
+    by itself).  A record without a stopping row (a killed run, or no ``state`` column) stops
+    at its last row: every row before it is repeated.
+    """
     path: Path
     ticks: tuple[int, ...]
     deflections: tuple[Deflection, ...]
     last_tick: int          # last row of the file (the run's last cycle)
+    stop_tick: int
 
 
 def read_replay_file(path: Path, period_s: float) -> ReplayRecord:
-    """Read and check a run's ``trajectory.csv``; :class:`InputError` names file, line and problem."""
+    """Read and check a run's ``trajectory.csv`` with the recorder's strict reader
+    (:func:`athena_hil.shell.recorder.read_csv_rows`); :class:`InputError` names file, line
+    and problem.  A last line cut short (a killed run) is dropped."""
     path = Path(path)
-    try:
-        with path.open(newline="", encoding="utf-8") as handle:
-            lines = handle.read().splitlines(keepends=True)
-    except FileNotFoundError:
+    if not path.is_file():
         raise InputError(f"{path}: no such file; expected the {REPLAY_FILE_NAME} of a run "
-                         "recorded with 'athena-hil run --out DIR'") from None
-    except UnicodeDecodeError as exc:
-        raise InputError(f"{path}: not a CSV text file: {exc}") from None
-    except OSError as exc:
-        raise InputError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    if lines and not lines[-1].endswith("\n"):
-        lines.pop()     # the last line of a killed run may be cut short: replay up to it
+                         "recorded with 'athena-hil run --out DIR'")
     try:
-        return _parse_replay(path, csv.reader(lines), period_s)
-    except csv.Error as exc:
-        raise InputError(f"{path}: not a CSV text file: {exc}") from None
+        header, table = read_csv_rows(path, ())
+    except RecorderError as exc:
+        raise InputError(str(exc)) from None
+    return _parse_replay(path, header, table, period_s)
 
 
-def _parse_replay(path: Path, reader: Any, period_s: float) -> ReplayRecord:
-    header = next(reader, None)
-    if header is None:
-        raise InputError(f"{path}: empty file, expected a header row with columns "
-                         f"{', '.join(REPLAY_COLUMNS)}")
+def _parse_replay(path: Path, header: list[str], table: list[dict[str, str]],
+                  period_s: float) -> ReplayRecord:
+    """The replay record of the rows ``table`` (line numbers: one row per line after the
+    header, as the recorder writes them)."""
     missing = [c for c in REPLAY_COLUMNS if c not in header]
     if missing:
         raise InputError(f"{path}: line 1: missing column(s) {', '.join(missing)} "
@@ -347,68 +354,64 @@ def _parse_replay(path: Path, reader: Any, period_s: float) -> ReplayRecord:
     dupes = sorted({c for c in header if header.count(c) > 1})
     if dupes:
         raise InputError(f"{path}: line 1: column(s) {', '.join(dupes)} appear more than once")
-    col = {name: header.index(name) for name in header}
-    axes = [col[c] for c in REPLAY_COLUMNS[2:]]
-
+    if not table:
+        raise InputError(f"{path}: no data rows after the header (the run recorded nothing)")
     ticks: list[int] = []
     deflections: list[Deflection] = []
     prev_tick: int | None = None
-    prev_line = 0
-    last_row: list[str] | None = None
-    for row in reader:
-        line = reader.line_num
-        if not row:
-            continue        # a blank line carries nothing
-        if len(row) != len(header):
-            raise InputError(f"{path}: line {line}: {len(row)} field(s), the header has "
-                             f"{len(header)} (truncated or corrupted row)")
-        text = row[col["tick"]].strip()
-        try:
-            tick = int(text)
-        except ValueError:
-            raise InputError(f"{path}: line {line}: column 'tick': found {text!r}, "
-                             "expected an integer tick") from None
-        if tick < 0 or (prev_tick is not None and tick <= prev_tick):
-            after = f" after tick {prev_tick} on line {prev_line}" if prev_tick is not None else ""
-            raise InputError(f"{path}: line {line}: column 'tick': found {tick}{after}, "
-                             "expected ticks >= 0 that increase from row to row")
-        flag = row[col["input_sampled"]].strip()
+    stop_tick: int | None = None
+    for line, row in enumerate(table, start=2):
+        tick = _replay_tick(path, line, row["tick"], prev_tick)
+        flag = row["input_sampled"].strip()
         if flag not in ("0", "1"):
             raise InputError(f"{path}: line {line}: column 'input_sampled': found {flag!r}, "
                              "expected 0 or 1")
-        values = []
-        for name, j in zip(REPLAY_COLUMNS[2:], axes):
-            cell = row[j].strip()
-            if flag == "0" and cell == "":
-                continue        # not sampled on this cycle: may be left empty
-            try:
-                values.append(float(cell))
-            except ValueError:
-                raise InputError(f"{path}: line {line}: column '{name}': found {cell!r}, "
-                                 "expected a number") from None
         if flag == "1":
             ticks.append(tick)
-            deflections.append(Deflection(*values))
-        prev_tick, prev_line, last_row = tick, line, row
-
-    if last_row is None:
-        raise InputError(f"{path}: no data rows after the header (the run recorded nothing)")
+            deflections.append(Deflection(*(_replay_number(path, line, name, row[name])
+                                            for name in REPLAY_COLUMNS[2:])))
+        else:       # not sampled on this cycle: may be left empty, else a number
+            for name in REPLAY_COLUMNS[2:]:
+                if row[name].strip():
+                    _replay_number(path, line, name, row[name])
+        if stop_tick is None and row.get("state", "").strip() in _LATCHED_STATES:
+            stop_tick = tick if row.get("scale", "").strip() in ("0.0", "0") else tick + 1
+        prev_tick = tick
     if not ticks:
         raise InputError(f"{path}: no row with input_sampled = 1: no input to replay")
-    if "time_s" in col:
+    last_line = len(table) + 1
+    if "time_s" in table[-1]:
         # A run recorded at another rate would replay its inputs at the wrong times.
-        cell = last_row[col["time_s"]].strip()
-        try:
-            time_s = float(cell)
-        except ValueError:
-            raise InputError(f"{path}: line {prev_line}: column 'time_s': found {cell!r}, "
-                             "expected a number") from None
+        time_s = _replay_number(path, last_line, "time_s", table[-1]["time_s"])
         if not abs(time_s - prev_tick * period_s) <= period_s / 2:
             raise InputError(
-                f"{path}: line {prev_line}: time_s = {time_s} s at tick {prev_tick} does not match "
+                f"{path}: line {last_line}: time_s = {time_s} s at tick {prev_tick} does not match "
                 f"the setpoint period t_s = {period_s} s (expected {prev_tick * period_s:.6g} s); "
                 "replay with the rate the run was recorded at (--rate-hz)")
-    return ReplayRecord(path, tuple(ticks), tuple(deflections), prev_tick)
+    return ReplayRecord(path, tuple(ticks), tuple(deflections), prev_tick,
+                        stop_tick if stop_tick is not None else prev_tick)
+
+
+def _replay_tick(path: Path, line: int, cell: str, prev_tick: int | None) -> int:
+    text = cell.strip()
+    try:
+        tick = int(text)
+    except ValueError:
+        raise InputError(f"{path}: line {line}: column 'tick': found {text!r}, "
+                         "expected an integer tick") from None
+    if tick < 0 or (prev_tick is not None and tick <= prev_tick):
+        after = f" after tick {prev_tick} on line {line - 1}" if prev_tick is not None else ""
+        raise InputError(f"{path}: line {line}: column 'tick': found {tick}{after}, "
+                         "expected ticks >= 0 that increase from row to row")
+    return tick
+
+
+def _replay_number(path: Path, line: int, name: str, cell: str) -> float:
+    try:
+        return float(cell.strip())
+    except ValueError:
+        raise InputError(f"{path}: line {line}: column '{name}': found {cell.strip()!r}, "
+                         "expected a number") from None
 
 
 class ReplayInput(_Opened, InputSource):
@@ -419,6 +422,9 @@ class ReplayInput(_Opened, InputSource):
     (nothing was recorded there: the hand is off).  ``change_time_s`` is
     ``start_time_s + tick * period_s`` of the newest sampled row whose deflection
     differs from the one before it.  ``run_dir`` may also be the CSV file itself.
+    ``duration_s`` ends the replay where the recorded run's stop began
+    (:attr:`ReplayRecord.stop_tick`), so the replay repeats the run to its last row,
+    the stop included.
     """
 
     def __init__(self, run_dir: Path, period_s: float):
@@ -427,13 +433,13 @@ class ReplayInput(_Opened, InputSource):
         path = run_dir if run_dir.is_file() else run_dir / REPLAY_FILE_NAME
         self.record = read_replay_file(path, self.period_s)
         self.name = f"replay:{path}"
-        self.duration_s = self.record.last_tick * self.period_s
+        self.duration_s = self.record.stop_tick * self.period_s
         # The end of the recording is one more sample: zero, at the tick after the last cycle.
         self._ticks = list(self.record.ticks) + [self.record.last_tick + 1]
         self._deflections = list(self.record.deflections) + [ZERO_DEFLECTION]
         self._change_ticks: list[int] = []
         held = ZERO_DEFLECTION
-        for tick, d in zip(self._ticks, self._deflections):
+        for tick, d in zip(self._ticks, self._deflections, strict=True):
             if not _same(d, held):
                 self._change_ticks.append(tick)
             held = d
