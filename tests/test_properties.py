@@ -165,12 +165,12 @@ def test_replay_sends_the_same_setpoints_bit_for_bit(tmp_path):
     original = _run(tmp_path, _scenario_events(evs), offset)
     replayed = tmp_path / "replayed"
     tip = [x + dx for x, dx in zip(X0, offset)]
-    # the same start pose and the same end (the original's scenario end starts its stop)
-    assert run_sim(replayed, "--input", "replay", "--replay", str(original),
-                   "--duration", repr(DURATION_S), "--sim-initial-tip",
+    # the same start pose; the replay ends where the original's stop began, by itself
+    assert run_sim(replayed, "--input", "replay", "--replay", str(original), "--sim-initial-tip",
                    *(repr(c) for c in tip)) == 0
     a, b = rows(original / "trajectory.csv"), rows(replayed / "trajectory.csv")
     assert len(a) == len(b)
+    assert summary(replayed)["final_tip_mm"] == summary(original)["final_tip_mm"]
     assert [[r[c] for c in Q_COLUMNS] for r in a] == [[r[c] for c in Q_COLUMNS] for r in b]
     assert cycle_payloads(original, a) == cycle_payloads(replayed, b)
     # and the payloads are not all the same (the run moved)
