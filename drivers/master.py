@@ -94,9 +94,11 @@ from .constants import (
     NMT_ENTER_PRE_OPERATIONAL,
     NMT_OPERATIONAL,
     NMT_STOP,
+    OD_CONTROLWORD,
     OD_DEVICE_TYPE,
     OD_ERROR_CODE,
     OD_ERROR_REGISTER,
+    OD_STATUSWORD,
 )
 from .monitor import DriveMonitor
 from .states import (
@@ -619,13 +621,40 @@ class _Stops:
                 syncs += 1
                 if seen_at is None:
                     seen_at = list(self._feedback_seen)
-        escalations = self._escalate([i for i in range(n) if confirmed_after[i] is None], tick + syncs)
+        unconfirmed = [i for i in range(n) if confirmed_after[i] is None]
+        by_sdo = self._disable_by_sdo(unconfirmed) if unconfirmed and self._last_cycle_sent else {}
+        escalations = self._escalate([i for i in unconfirmed if i not in by_sdo], tick + syncs)
+        limit_s = self.cfg.drives.state_timeout_s
+        for i in by_sdo:
+            escalations[i] = (f"no disabled state by PDO within drives.state_timeout_s = "
+                              f"{limit_s:g} s: disabled by an SDO write of 0x6040, confirmed by "
+                              "an SDO read of 0x6041")
         return StopReport(tuple(
-            NodeStop(s.node_id, s.axis, confirmed_after[i] is not None,
-                     describe_statusword(self.monitor.axes[i].statusword),
+            NodeStop(s.node_id, s.axis, confirmed_after[i] is not None or i in by_sdo,
+                     describe_statusword(by_sdo.get(i, self.monitor.axes[i].statusword)),
                      syncs if confirmed_after[i] is None else confirmed_after[i],
                      escalations.get(i), self._quick_stop_seen[i])
             for i, s in enumerate(self.scales)), self._quick_stop_tick)
+
+    def _disable_by_sdo(self, indices: Sequence[int]) -> dict[int, int]:
+        """The disable by SDO (0x6040 acts as by PDO, CiA 402) for drives whose RPDOs did not
+        take it, each confirmed by an SDO read of 0x6041; a drive that does not answer at
+        once is left to NMT stop.  Returns the confirmed ones with their statusword."""
+        done = {}
+        with self._sdo_exchange():
+            for i in indices:
+                sdo = self.sdo[i]
+                try:
+                    statusword = sdo.read(OD_STATUSWORD, 0, attempts=1)
+                    for _ in range(3):      # QUICK STOP ACTIVE -> 0x00; OPERATION ENABLED -> 0x06
+                        if power_state(statusword) in DISABLED_STATES:
+                            done[i] = statusword
+                            break
+                        sdo.write(OD_CONTROLWORD, 0, _disable_word(power_state(statusword)))
+                        statusword = sdo.read(OD_STATUSWORD, 0)
+                except (SdoRefused, SdoNoAnswer) as exc:
+                    logger.error("%s: disable by SDO failed: %s", self._node_label(i), exc)
+        return done
 
     def _escalate(self, unconfirmed: Sequence[int], tick: int) -> dict[int, str]:
         """NMT stop to each drive whose disable stayed unconfirmed: CiA 402 applies its 0x6007
@@ -645,7 +674,8 @@ class _Stops:
                     self._sync_slot()
             if self.peer is not None:
                 self.peer.service(tick)          # stepped: the drive acts on it now
-            out[i] = (f"no disabled state within drives.state_timeout_s = {limit_s:g} s; "
+            out[i] = (f"no disabled state within drives.state_timeout_s = {limit_s:g} s, none "
+                      "by SDO either; "
                       + ("NMT stop sent (the drive's 0x6007 reaction applies)" if problem is None
                          else f"NMT stop could not be sent either: {problem}"))
             logger.error("%s: %s", self._node_label(i), out[i])
@@ -730,6 +760,7 @@ class CiA402Drives(_BringUp, _Stops, Drives):
         self._now = 0               # latest tick the loop gave us
         self.sync_tick = 0          # tick of the latest SYNC sent
         self._beating = False       # the master's heartbeat has started (the drives consume it)
+        self._last_cycle_sent = True  # False while the bus refuses frames (no SDO is tried then)
         self._configured = False
         self._closed = False
 
@@ -838,9 +869,11 @@ class CiA402Drives(_BringUp, _Stops, Drives):
             self._send_frames(controlwords, tick)
         except can.CanError as exc:
             self.counters["send_errors"] += 1
+            self._last_cycle_sent = False
             self.monitor.event(DriveEventKind.SEND_ERROR, None, tick,
                                f"CAN send failed, this cycle's SYNC not sent: {exc}")
             return False
+        self._last_cycle_sent = True
         if self.peer is not None:
             self.peer.service(tick)
         return True
