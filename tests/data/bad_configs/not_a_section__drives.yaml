@@ -37,8 +37,9 @@ watchdog: {det_warn: 0.05, det_stop: 0.02, kinematic_margin_mm: 2.0, limit_clear
   slowdown_time_s: 0.5, input_timeout_s: 0.5, max_consecutive_overruns: 5}
 loop:
   spin_margin_s: 0.0002
+  send_policy: deadline
   realtime:
-    enabled: false
+    enabled: auto
     fifo_priority: 80
     cpu_affinity: []
     lock_memory: true

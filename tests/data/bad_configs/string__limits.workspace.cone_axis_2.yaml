@@ -37,8 +37,9 @@ watchdog: {det_warn: 0.05, det_stop: 0.02, kinematic_margin_mm: 2.0, limit_clear
   slowdown_time_s: 0.5, input_timeout_s: 0.5, max_consecutive_overruns: 5}
 loop:
   spin_margin_s: 0.0002
+  send_policy: deadline
   realtime:
-    enabled: false
+    enabled: auto
     fifo_priority: 80
     cpu_affinity: []
     lock_memory: true
@@ -52,7 +53,11 @@ drives:
   velocity_feedforward: false
   velocity_feedback: false
   sdo_timeout_s: 0.5
-  state_timeout_s: 0.5
+  sdo_retries: 2
+  boot_timeout_s: 5.0
+  state_timeout_s: 2.0
+  fault_reset_on_start: false
+  demand_latency_syncs: 1
   axes:
   - {name: q1, node_id: 1, counts_per_unit: 1000.0, sign: 1, offset_counts: 0}
   - {name: q2, node_id: 2, counts_per_unit: 1000.0, sign: 1, offset_counts: 0}

@@ -1,4 +1,4 @@
-# expect: line 91, column 7 | a flow mapping
+# expect: line 106, column 7 | a flow mapping
 # ATHENA parallel robot for pancreatic MIS: the robot as the bridge sees it.
 #
 # Defaults are the seed paper's case study (Section 4). Every key carries its
@@ -70,12 +70,22 @@ watchdog:
 
 loop:
   spin_margin_s: 0.0002    # sleep until deadline - margin, then spin
-  realtime:
-    enabled: false         # the control PC sets this true (docs/performance.md)
-    fifo_priority: 80
-    cpu_affinity: []       # e.g. [3] for an isolated core
-    lock_memory: true
-    freeze_gc: true
+  send_policy: deadline    # deadline: each wake-up first sends the RPDOs and SYNC computed in the
+                           # previous cycle, then computes the next; after_compute: they go out
+                           # as soon as the cycle's compute is done (SYNC jitter = compute spread)
+  realtime:                # docs/performance.md section 6: what each setting and priority is for
+    enabled: auto          # auto: try all, one stderr line if not permitted; true: each failure
+                           # is a problem in summary.json; false: try none
+    fifo_priority: 80      # SCHED_FIFO of the loop's thread
+    # Optional, SCHED_FIFO of what the cycle depends on (defaults relative to fifo_priority):
+    #   simulator_priority     the in-process drive simulator's thread (fifo_priority - 1)
+    #   bus_receive_priority   python-can receive (Notifier) threads (fifo_priority + 1)
+    #   recorder_priority      the recorder's writer process (fifo_priority // 2, at most
+    #                          fifo_priority and simulator_priority)
+    #   simulator_on_loop_cpu  the simulator's thread and the loop's on one CPU (true)
+    cpu_affinity: []       # the loop's thread; e.g. [3] for an isolated core
+    lock_memory: true      # mlockall(MCL_CURRENT | MCL_FUTURE)
+    freeze_gc: true        # gc.freeze() + gc.disable() for the run
 
 drives:
   feedback_period_s: 0.002     # TPDOs come every n-th SYNC, n = ceil(this / t_s)
@@ -85,8 +95,13 @@ drives:
   following_error_window: [1.0, 1.0, 0.02, 0.05]   # 0x6065, in axis units (mm, mm, rad, rad)
   velocity_feedforward: false  # RPDO2: 0x60B1 from Q-dot
   velocity_feedback: false     # TPDO2: 0x606C velocity actual with the feedback
-  sdo_timeout_s: 0.5
-  state_timeout_s: 0.5         # CiA 402 state change must be seen this fast
+  sdo_timeout_s: 0.5           # an SDO transfer without an answer within this is repeated,
+  sdo_retries: 2               # this many times (a lost answer costs one sdo_timeout_s)
+  boot_timeout_s: 5.0          # wait this long for every node's boot-up message or SDO answer
+  state_timeout_s: 2.0         # per CiA 402 transition (commutation, brake release take time)
+  fault_reset_on_start: false  # true: reset a drive found in FAULT at start (run --fault-reset)
+  demand_latency_syncs: 1      # following check: target of SYNC k - 1 against feedback of SYNC k
+  # identity: {vendor_id: 0x0000009A, product_code: 0x00030924}   # 0x1018 every drive must report
   axes:
     - {name: q1, node_id: 1, counts_per_unit: 1000.0,   sign: 1, offset_counts: 0   # counts/mm
     - {name: q2, node_id: 2, counts_per_unit: 1000.0,   sign: 1, offset_counts: 0}   # counts/mm
