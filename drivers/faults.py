@@ -1,12 +1,20 @@
-"""Injected faults: what each kind does, what its parameter means, and the spec text.
+"""Injected faults and drive personalities: what each does, what its parameter means, the spec text.
 
 This module owns the fault vocabulary of the simulated drives and bus:
 :data:`FAULT_KINDS` (each :class:`FaultKind` with its documented
 :class:`FaultParameter`), :class:`FaultSpec`, the ``KIND@TIME[:NODE][=PARAM]``
 text (:func:`parse_fault`, :func:`format_fault`) and :func:`fault_time_warning`.
-Every refusal is a :class:`FaultSpecError`, a ``ValueError`` whose message is one
-line naming what was wrong and what was expected.  Pure; it imports only
-:mod:`.constants`.
+
+It also owns the drive personalities, behaviours that real drives show from power-on
+and that CiA 301/402 allows (a boot delay, no RTR, a read-only 0x1014, ...):
+:data:`PERSONALITIES` (each :class:`Personality` with its :class:`FaultParameter`),
+:class:`PersonalitySpec`, the ``NAME[:NODE][=PARAM]`` text (:func:`parse_personality`,
+:func:`format_personality`) and :class:`DriveTraits`, what one drive does with the
+personalities that apply to it (:func:`drive_traits`).
+
+Every refusal is a :class:`FaultSpecError` (:class:`PersonalitySpecError` for a
+personality), a ``ValueError`` whose message is one line naming what was wrong and what
+was expected.  Pure; it imports only :mod:`.constants`.
 """
 
 from __future__ import annotations
@@ -274,3 +282,197 @@ def fault_time_warning(spec: FaultSpec, duration_ticks: int | None, t_s: float) 
     return (f"fault {format_fault(spec, t_s)} comes at {spec.at_tick * t_s:g} s (tick "
             f"{spec.at_tick}), not before the end of the run at {duration_ticks * t_s:g} s "
             f"(tick {duration_ticks}): it acts at most on the stop, if at all")
+
+
+# =========================================================================== drive personalities
+#: 0x603F of ``power_on_fault`` without a parameter: DC link under-voltage (the motor supply
+#: comes up after the logic supply).
+POWER_ON_FAULT_DEFAULT = 0x3220
+#: The object whose first SDO answer ``lost_sdo_answer`` loses without a parameter: the TPDO1
+#: mapping, in the middle of the CiA 301 mapping procedure.
+LOST_SDO_ANSWER_DEFAULT = 0x1A00
+
+
+class PersonalitySpecError(FaultSpecError):
+    """A personality spec that cannot be applied (``subject`` names it, e.g.
+    ``personality 'boot_delay:9'``)."""
+
+
+@dataclass(frozen=True, slots=True)
+class Personality:
+    """One drive personality: what the drive does, and its parameter if it takes one."""
+    name: str
+    summary: str
+    parameter: FaultParameter | None = None
+
+    def describe(self) -> str:
+        param = (f"; =PARAM: {self.parameter.describe()}" if self.parameter is not None
+                 else "; no parameter")
+        return f"{self.summary}{param}"
+
+
+def _personalities(*kinds: Personality) -> dict[str, Personality]:
+    return {k.name: k for k in kinds}
+
+
+PERSONALITIES: dict[str, Personality] = _personalities(
+    Personality("boot_delay", "the drive stays silent in INITIALISATION this long after power-on "
+                              "and after an NMT reset node, then sends its boot-up",
+                parameter=FaultParameter("the boot time", "ms", 1, 60_000, 2000)),
+    Personality("slow_enable", "the first enable operation after power-on (SWITCHED ON -> "
+                               "OPERATION ENABLED: commutation, brake release) takes this long",
+                parameter=FaultParameter("the time of the first enable", "ms", 1, 60_000, 800)),
+    Personality("power_on_fault", "the drive powers up in FAULT with this 0x603F error code; "
+                                  "a fault reset clears it",
+                parameter=FaultParameter("the CiA 301 error code", "", 0x1000, 0xFFFF,
+                                         POWER_ON_FAULT_DEFAULT, hex=True)),
+    Personality("no_rtr", "no RTR support: TPDO COB-IDs have bit 30 set, and a write with bit "
+                          "30 = 0 is refused with abort 0x06090030"),
+    Personality("emcy_cob_id_const", "0x1014 COB-ID EMCY is read-only (const): every write is "
+                                     "refused with abort 0x06010002"),
+    Personality("factory_tpdos", "TPDO3 (statusword, position actual) and TPDO4 (statusword, "
+                                 "velocity actual) are valid from power-on, event-driven "
+                                 "(transmission type 255, event timer 100 ms)"),
+    Personality("demand_latency", "the target position and velocity offset act this many SYNCs "
+                                  "later than the standard's next SYNC",
+                parameter=FaultParameter("the extra demand latency", "SYNCs", 1, 100, 1)),
+    Personality("sync_watchdog", "in OPERATION ENABLED the drive faults (EMCY 0x8100) when no "
+                                 "SYNC has come for this many periods (and a half)",
+                parameter=FaultParameter("the periods without SYNC", "periods", 1, 1000, 2)),
+    Personality("lost_sdo_answer", "the first SDO request to this object is carried out but "
+                                   "never answered (once)",
+                parameter=FaultParameter("the object index", "", 0x1000, 0x9FFF,
+                                         LOST_SDO_ANSWER_DEFAULT, hex=True)),
+    Personality("slow_sdo", "every SDO answer comes this late",
+                parameter=FaultParameter("the SDO answer delay", "ms", 1, 10_000, 20)),
+)
+
+
+@dataclass(frozen=True, slots=True)
+class PersonalitySpec:
+    """One personality ``name`` (see PERSONALITIES) at ``node_id`` (None = every node), with
+    an optional parameter (see :attr:`Personality.parameter`)."""
+    name: str
+    node_id: int | None = None
+    param: int | None = None
+
+    def __post_init__(self):
+        problem = _personality_problem(self.name, self.node_id, self.param)
+        if problem is not None:
+            raise PersonalitySpecError(f"personality {self.name}", problem)
+
+    @property
+    def value(self) -> int | None:
+        """The parameter, or the personality's default."""
+        parameter = PERSONALITIES[self.name].parameter
+        if self.param is not None or parameter is None:
+            return self.param
+        return parameter.default
+
+    def applies_to(self, node_id: int) -> bool:
+        return self.node_id is None or self.node_id == node_id
+
+
+def _personality_problem(name: str, node_id: object, param: object) -> str | None:
+    if name not in PERSONALITIES:
+        return f"unknown personality {name!r}; known personalities: {', '.join(PERSONALITIES)}"
+    if node_id is not None and (isinstance(node_id, bool) or not isinstance(node_id, int)
+                                or not NODE_ID_MIN <= node_id <= NODE_ID_MAX):
+        return f"node {node_id!r}, expected a node id in {NODE_ID_MIN}..{NODE_ID_MAX}"
+    if param is not None:
+        parameter = PERSONALITIES[name].parameter
+        if parameter is None:
+            return f"{name} takes no parameter"
+        return parameter.problem(param)
+    return None
+
+
+def parse_personality(text: str, node_ids: Iterable[int] | None = None) -> PersonalitySpec:
+    """Parse ``NAME[:NODE][=PARAM]``: NODE one of ``node_ids`` (without it: every drive),
+    PARAM a whole number (``0x`` hex allowed) in the personality's range
+    (:meth:`Personality.describe`).  E.g. ``boot_delay``, ``boot_delay:2=2500``,
+    ``power_on_fault:2=0x3220``, ``no_rtr``.  Raises :class:`PersonalitySpecError`."""
+    where = f"personality {text!r}"
+    head, eq, param_text = text.partition("=")
+    name, colon, node_text = head.partition(":")
+    name = name.strip()
+    if not name:
+        raise PersonalitySpecError(where, "expected NAME[:NODE][=PARAM], e.g. boot_delay:2=2500")
+    if name not in PERSONALITIES:
+        raise PersonalitySpecError(where, f"unknown personality {name!r}; known personalities: "
+                                          f"{', '.join(PERSONALITIES)}")
+    known = None if node_ids is None else sorted(node_ids)
+    try:
+        node = _parse_node(where, node_text.strip(), known) if colon else None
+        param = _parse_param(where, param_text.strip()) if eq else None
+    except FaultSpecError as exc:
+        raise PersonalitySpecError(exc.subject, exc.problem) from None
+    problem = _personality_problem(name, node, param)
+    if problem is not None:
+        raise PersonalitySpecError(where, problem)
+    return PersonalitySpec(name, node, param)
+
+
+def parse_personality_for_config(text: str, cfg) -> PersonalitySpec:
+    """:func:`parse_personality` with the drives' node ids of a robot configuration."""
+    return parse_personality(text, [a.node_id for a in cfg.drives.axes])
+
+
+def format_personality(spec: PersonalitySpec) -> str:
+    """The ``NAME[:NODE][=PARAM]`` text of a spec (inverse of :func:`parse_personality`)."""
+    text = spec.name
+    if spec.node_id is not None:
+        text += f":{spec.node_id}"
+    if spec.param is not None:
+        parameter = PERSONALITIES[spec.name].parameter
+        text += f"=0x{spec.param:X}" if parameter is not None and parameter.hex else f"={spec.param}"
+    return text
+
+
+@dataclass(frozen=True, slots=True)
+class DriveTraits:
+    """What one simulated drive does beyond the strict minimum of CiA 301/402; the default
+    is the strict drive.  Built from the personalities by :func:`drive_traits`."""
+    boot_time_s: float = 0.0                   # INITIALISATION at power-on and reset node
+    first_enable_s: float = 0.0                # SWITCHED ON -> OPERATION ENABLED, the first time
+    power_on_fault: int | None = None          # 0x603F at power-on, in FAULT
+    rtr_allowed: bool = True                   # False: TPDO COB-ID bit 30 must be 1
+    emcy_cob_id_const: bool = False            # 0x1014 read-only
+    factory_tpdos: bool = False                # TPDO3/TPDO4 valid at power-on, event-driven
+    demand_latency_syncs: int = 0              # beyond the next SYNC
+    sync_watchdog_periods: int | None = None   # fault without SYNC for this long in OPERATION ENABLED
+    lost_sdo_index: int | None = None          # the first request to it gets no answer
+    sdo_delay_s: float = 0.0                   # every SDO answer this late
+
+
+_TRAIT_OF = {
+    "boot_delay": lambda v: {"boot_time_s": v / 1000},
+    "slow_enable": lambda v: {"first_enable_s": v / 1000},
+    "power_on_fault": lambda v: {"power_on_fault": v},
+    "no_rtr": lambda v: {"rtr_allowed": False},
+    "emcy_cob_id_const": lambda v: {"emcy_cob_id_const": True},
+    "factory_tpdos": lambda v: {"factory_tpdos": True},
+    "demand_latency": lambda v: {"demand_latency_syncs": v},
+    "sync_watchdog": lambda v: {"sync_watchdog_periods": v},
+    "lost_sdo_answer": lambda v: {"lost_sdo_index": v},
+    "slow_sdo": lambda v: {"sdo_delay_s": v / 1000},
+}
+
+
+def drive_traits(node_id: int, specs: Iterable[PersonalitySpec]) -> DriveTraits:
+    """The traits of drive ``node_id`` under ``specs``.  A personality given twice for the
+    same drive (once for every node and once for it, say) is refused: which one holds would
+    be a guess."""
+    fields: dict[str, object] = {}
+    seen: dict[str, PersonalitySpec] = {}
+    for spec in specs:
+        if not spec.applies_to(node_id):
+            continue
+        if spec.name in seen:
+            raise PersonalitySpecError(
+                f"personality {format_personality(spec)!r}",
+                f"{spec.name} is also given as {format_personality(seen[spec.name])!r} for "
+                f"node {node_id}; expected each personality once per drive")
+        seen[spec.name] = spec
+        fields.update(_TRAIT_OF[spec.name](spec.value))
+    return DriveTraits(**fields)

@@ -22,7 +22,7 @@ import can
 import canopen
 
 from .constants import EDS_PATH
-from .faults import FaultSpec
+from .faults import FaultSpec, PersonalitySpec
 from .master import CiA402Drives
 from .simulator import MASTER_BUS_FAULTS, DriveSimulator, MasterBusFaults
 
@@ -161,7 +161,8 @@ class SimulatorHandle:
 
 def start_simulated_system(cfg, initial_q: Sequence[float] | None = None,
                            faults: Iterable[FaultSpec] = (), log_path: Path | None = None,
-                           stepped: bool = True, channel: str | None = None
+                           stepped: bool = True, channel: str | None = None,
+                           personalities: Iterable[PersonalitySpec] = ()
                            ) -> tuple[CiA402Drives, SimulatorHandle]:
     """The simulated drives and the CiA 402 master on one fresh virtual CAN channel.
 
@@ -171,6 +172,9 @@ def start_simulated_system(cfg, initial_q: Sequence[float] | None = None,
     the CPU allows); ``stepped=False``: it runs in a receive thread (real time).
     ``log_path`` (.log/.asc/.blf) records every frame on the bus, SDO/NMT/heartbeat included.
     ``initial_q`` (axis units) is where the drives stand; default the middle of the joint limits.
+    ``personalities`` (:func:`.faults.parse_personality`) make drives behave as some real ones
+    do (a boot delay, no RTR, ...); without any the drives are the strict CiA 301/402 ones.
+    Raises :class:`.faults.FaultSpecError` for a fault or personality the simulator cannot apply.
     """
     channel = channel or f"athena-sim-{uuid.uuid4().hex[:12]}"
     log = CanLogger(channel, log_path) if log_path is not None else None
@@ -182,8 +186,16 @@ def start_simulated_system(cfg, initial_q: Sequence[float] | None = None,
     adapter = None
     if any(f.kind in MASTER_BUS_FAULTS for f in faults):
         master_bus = adapter = MasterBusFaults(master_bus)
-    sim = DriveSimulator(cfg, sim_bus, faults=faults, initial_q=initial_q, master_bus=adapter)
-    drives = CiA402Drives(cfg, master_bus, peer=sim if stepped else None)
+    try:
+        sim = DriveSimulator(cfg, sim_bus, faults=faults, personalities=personalities,
+                             initial_q=initial_q, master_bus=adapter)
+        drives = CiA402Drives(cfg, master_bus, peer=sim if stepped else None)
+    except BaseException:
+        for bus in (master_bus, sim_bus):
+            bus.shutdown()
+        if log is not None:
+            log.close()
+        raise
     if not stepped:
         sim.tick_source = lambda: drives.sync_tick
     sim.boot()

@@ -1,54 +1,70 @@
-"""Virtual-CAN drive simulator: the four axis drives as CANopen CiA 402 slaves.
+"""Virtual-CAN drive simulator: the four axis drives as CANopen CiA 301 / CiA 402 slaves.
 
-``canopen.LocalNode`` gives each drive its object dictionary (from the EDS), the
-SDO server, NMT and the EMCY producer.  Written here, because LocalNode has none
-of it: SYNC, RPDO and TPDO handling (honouring the PDO mapping the master wrote),
-the CiA 402 power state machine, the CSP motor model, heartbeat production and
-fault injection.
+Each drive follows CiA 301 and CiA 402 as strictly as a test of a master needs:
 
-The drives' cycle runs on the SYNC: the motor advances exactly one interpolation
-period (0x60C2) per SYNC, heartbeats go out every round(0x1017 / period) SYNCs
-and faults start at the SYNC of a tick.  So a run is the same run to run.
+- NMT: INITIALISATION is silent for the boot time, then the boot-up message and
+  PRE-OPERATIONAL; reset communication and reset node send the boot-up again and restore
+  0x1000-0x1FFF (and 0x2000-0x9FFF, the application) to their defaults; SDO, EMCY and
+  SYNC are served in PRE-OPERATIONAL and OPERATIONAL only, PDOs in OPERATIONAL only, and
+  RPDO data not yet actuated is discarded on leaving OPERATIONAL.
+- Heartbeat: the producer runs on its own 0x1017 timer in every state but
+  INITIALISATION; the consumer 0x1016 starts at the first heartbeat it receives and, on a
+  loss, sends EMCY 0x8130 and applies the 0x6007 reaction, which NMT stop and the resets
+  apply too.
+- Parameters act when written; PDOs follow the CiA 301 mapping procedure (a mapping is
+  changed only while the PDO is invalid and sub 0 is 0, only with objects the EDS calls
+  mappable in that direction, up to 64 bits), synchronous TPDOs are sampled at the SYNC
+  and synchronous RPDOs actuated at the next SYNC; 0x6040 and 0x607A written by SDO act
+  as by PDO; aborts carry the CiA 301 codes (0x06090011 for a sub-index that does not exist).
+- CiA 402: the transition table only, FAULT REACTION ACTIVE before FAULT, a fault reset on
+  the rising edge of controlword bit 7 only.
 
-The drives supervise the master as configured: heartbeat consumer 0x1016 with
-the 0x6007 reaction (EMCY 0x8130, then e.g. a latched quick stop), and targets
-limited to 0x607D (statusword bit 11).  That runs on the drives' own clock: one
-period per :meth:`DriveSimulator.service` stepped (i.e. per SYNC the master
-sends), the wall clock in real time, so a master that died, SYNC and all, is
-still noticed; without SYNC for SYNC_LOSS_PERIODS the cycle runs on that clock,
-holding the last target.
+What a drive does beyond that minimum comes from its personality (:class:`.faults.DriveTraits`:
+a boot delay, no RTR, a read-only 0x1014, ...), and injected faults come from
+:class:`.faults.FaultSpec`.
+
+Clocks: the drives' cycle runs on the SYNC (the motor advances one interpolation period,
+0x60C2, per SYNC; without SYNC for SYNC_LOSS_PERIODS it runs on the drives' own clock,
+holding the last target).  The drives' own clock (heartbeats, the consumer, event timers,
+the first enable) is, stepped, one period per :meth:`DriveSimulator.service` (i.e. per
+SYNC the master sends), and the wall clock in real time.  The boot time and SDO answer
+delays always run on the wall clock: the master's SDO client waits on it.
 
 Three ways to run it:
 
 - stepped (tests, batch tools): the master calls :meth:`DriveSimulator.service`
   after each SYNC; :func:`start_simulated_system` wires that up;
 - in-process real time: a receive thread (:meth:`DriveSimulator.start`);
-- its own process on SocketCAN: ``athena-hil sim-drives --interface socketcan
-  --channel vcan0`` (fault ticks then count SYNCs from the first one seen).
+- its own process: ``athena-hil sim-drives --interface socketcan --channel vcan0``
+  (fault ticks then count SYNCs from the first one seen).
 
-This module owns the simulated drives (:class:`SimulatedAxisDrive`,
-:class:`DriveSimulator`, :func:`run_simulator`) and the fault-injecting CAN
-adapter of the master (:class:`MasterBusFaults`).  It shares with the master
-only :mod:`.base`, :mod:`.constants`, :mod:`.states`, :mod:`.units` and
-:mod:`.faults`; it never imports the master (:mod:`.simsystem` wires the two).
+This module owns the simulated drives (:class:`Cia301Slave`, the communication side,
+:class:`SimulatedAxisDrive`, the CiA 402 drive on top of it, :class:`DriveSimulator`,
+:func:`run_simulator`) and the fault-injecting CAN adapter of the master
+(:class:`MasterBusFaults`).  ``canopen.LocalNode`` holds each drive's object dictionary
+(from the EDS) and runs its SDO server protocol.  It shares with the master only
+:mod:`.base`, :mod:`.constants`, :mod:`.states`, :mod:`.units` and :mod:`.faults`; it
+never imports the master (:mod:`.simsystem` wires the two).
 """
 
 from __future__ import annotations
 
 import contextlib
+import heapq
+import itertools
 import math
 import struct
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable, Iterator, Sequence
 
 import can
 import canopen
-from canopen.nmt import NmtSlave
-from canopen.sdo import SdoAbortedError
+from canopen.objectdictionary import ODVariable
+from canopen.sdo import SdoAbortedError, SdoServer
 
 from .constants import (
     ABORT_CANNOT_STORE,
@@ -56,30 +72,48 @@ from .constants import (
     ABORT_CONNECTION_FAULT,
     ABORT_CONNECTION_NO_ACTION,
     ABORT_CONNECTION_QUICK_STOP,
+    ABORT_DEVICE_STATE,
+    ABORT_NO_OBJECT,
+    ABORT_NO_SUBINDEX,
     ABORT_NOT_MAPPABLE,
+    ABORT_PDO_LENGTH,
     ABORT_VALUE_RANGE,
     CAN_ERR_BUSOFF,
     COB_EMCY,
+    COB_FRAME_29BIT,
     COB_HEARTBEAT,
     COB_ID_MASK,
     COB_INVALID,
     COB_NMT,
+    COB_NO_RTR,
     COB_SDO_REQUEST,
+    COB_SDO_RESPONSE,
     COB_SYNC,
+    COB_SYNC_GENERATOR,
     COB_TPDO1,
     EDS_PATH,
+    EMCY_COMMUNICATION,
     EMCY_FOLLOWING_ERROR,
     EMCY_HEARTBEAT,
     EMCY_PDO_LENGTH,
+    EMCY_PDO_LENGTH_EXCEEDED,
     EMCY_POSITION_LIMIT,
     ERROR_REGISTER_COMMUNICATION,
     ERROR_REGISTER_GENERIC,
     MODE_CSP,
+    NMT_ALL_NODES,
     NMT_BOOT_UP,
     NMT_ENTER_PRE_OPERATIONAL,
     NMT_OPERATIONAL,
+    NMT_PRE_OPERATIONAL,
     NMT_RESET_COMMUNICATION,
+    NMT_RESET_NODE,
+    NMT_START,
+    NMT_STOP,
+    NMT_STOPPED,
     OD_ABORT_CONNECTION_OPTION,
+    OD_COB_ID_EMCY,
+    OD_COB_ID_SYNC,
     OD_CONSUMER_HEARTBEAT,
     OD_CONTROLWORD,
     OD_ERROR_CODE,
@@ -92,18 +126,27 @@ from .constants import (
     OD_PRODUCER_HEARTBEAT,
     OD_QUICK_STOP_DECELERATION,
     OD_QUICK_STOP_OPTION,
-    OD_RPDO_COMM,
     OD_SOFTWARE_POSITION_LIMIT,
     OD_STATUSWORD,
     OD_TARGET_POSITION,
-    OD_TPDO_COMM,
     OD_VELOCITY_ACTUAL,
     OD_VELOCITY_OFFSET,
     PDO_COB_ID,
+    PDO_EVENT_TIMER,
+    PDO_INHIBIT_TIME,
     PDO_MAPPING_OFFSET,
     PDO_TRANSMISSION_TYPE,
 )
-from .faults import FaultSpec, FaultSpecError, format_fault
+from .faults import (
+    DriveTraits,
+    FaultSpec,
+    FaultSpecError,
+    PersonalitySpec,
+    PersonalitySpecError,
+    drive_traits,
+    format_fault,
+    format_personality,
+)
 from .states import (
     CW_BIT_ENABLE_OPERATION,
     CW_BIT_ENABLE_VOLTAGE,
@@ -119,18 +162,67 @@ from .units import INT32_MAX, INT32_MIN, AxisScale, axis_scales
 
 POSITION_LIMIT_MARGIN = 0.02        # hardware limits (fault) = joint limits widened by 2 % of the range
 SYNC_LOSS_PERIODS = 3               # no SYNC for this many periods: the drive runs its cycle itself
-
-_STRUCT_CHAR = {0x2: "b", 0x3: "h", 0x4: "i", 0x5: "B", 0x6: "H", 0x7: "I"}
-# What an RPDO / a TPDO may carry here.
-_RPDO_OBJECTS = (OD_CONTROLWORD, OD_TARGET_POSITION, OD_VELOCITY_OFFSET)
-_TPDO_OBJECTS = (OD_STATUSWORD, OD_POSITION_ACTUAL, OD_VELOCITY_ACTUAL, OD_ERROR_CODE,
-                 OD_MODES_OF_OPERATION_DISPLAY)
-_RPDO_MAPPING = tuple(c + PDO_MAPPING_OFFSET for c in OD_RPDO_COMM)
-_TPDO_MAPPING = tuple(c + PDO_MAPPING_OFFSET for c in OD_TPDO_COMM)
-_TRANSMISSION_SYNCHRONOUS = range(1, 241)   # PDO transmission types 1..240: every n-th SYNC
+MAX_FREE_CYCLES = 1000              # a clock that jumped (a suspended process) is not caught up further
 #: Faults of the master's own CAN adapter (applied through :class:`MasterBusFaults`).
 MASTER_BUS_FAULTS = ("send_error", "bus_off")
 FOREIGN_EVERY_SYNCS = 50
+
+NMT_INITIALISING = NMT_BOOT_UP      # 0: the state a boot-up message reports
+_NMT_SERVING = (NMT_PRE_OPERATIONAL, NMT_OPERATIONAL)   # SDO, EMCY and SYNC are served here
+_BOOT_UP = b"\x00"
+_COMMUNICATION_AREA = (0x1000, 0x1FFF)
+_APPLICATION_AREA = (0x2000, 0x9FFF)    # manufacturer and device profile area: reset node
+_RPDO_COMM_AREA = (0x1400, 0x15FF)
+_TPDO_COMM_AREA = (0x1800, 0x19FF)
+_TPDO_TYPES = frozenset(range(0, 241)) | {252, 253, 254, 255}
+_RPDO_TYPES = frozenset(range(0, 241)) | {254, 255}
+_RTR_TYPES = frozenset({252, 253})
+_SYNCHRONOUS_MAX = 240                  # transmission types 0..240 act on the SYNC
+#: CAN-IDs no PDO may use (CiA 301): NMT, SYNC/EMCY, TIME, SDO, LSS and NMT error control ranges.
+_RESTRICTED_CAN_IDS = ((0x000, 0x07F), (0x101, 0x180), (0x581, 0x5FF), (0x601, 0x67F),
+                       (0x6E0, 0x6FF), (0x701, 0x7FF))
+_COB_ID_RESERVED = 0x1FFFF800           # bits 11..28 of a COB-ID entry with an 11-bit identifier
+_COB_ID_BITS_0_TO_29 = 0x3FFFFFFF       # what may not change while a PDO exists
+PDO_MAX_BITS = 64
+SDO_INITIATE_REQUESTS = (0x20, 0x40)    # command specifier bits of an initiate download / upload
+#: factory_tpdos: TPDO3 and TPDO4 valid at power-on, event-driven, this event timer.
+FACTORY_TPDOS = (0x1802, 0x1803)
+FACTORY_EVENT_TIMER_MS = 100
+FOLLOWING_WINDOW_OFF = 0xFFFFFFFF       # 0x6065 of this value switches the following check off
+#: The drive without a personality: CiA 301/402 and nothing more.
+STRICT_DRIVE = DriveTraits()
+_EPS_S = 1e-9
+
+_STRUCT_CHAR = {0x2: "b", 0x3: "h", 0x4: "i", 0x5: "B", 0x6: "H", 0x7: "I"}
+_STATUSWORD = {**REPORTED_STATUSWORD, PowerState.NOT_READY_TO_SWITCH_ON: 0x0200,
+               PowerState.FAULT_REACTION_ACTIVE: 0x021F}
+#: The error register bit of each error code class (CiA 301): current, voltage, temperature;
+#: communication (0x81xx, 0x82xx) is bit 4; every error sets bit 0 (generic).
+_ERROR_REGISTER_BITS = {0x2: 0x02, 0x3: 0x04, 0x4: 0x08}
+_COMMUNICATION_ERROR_CLASSES = (0x81, 0x82)
+_POWER_STAGE_ON = (PowerState.SWITCHED_ON, PowerState.OPERATION_ENABLED, PowerState.QUICK_STOP_ACTIVE)
+
+
+def error_register_of(code: int) -> int:
+    """0x1001 while the drive holds error ``code`` (0 without one)."""
+    if not code:
+        return 0
+    if code >> 8 in _COMMUNICATION_ERROR_CLASSES:
+        return ERROR_REGISTER_COMMUNICATION
+    return ERROR_REGISTER_GENERIC | _ERROR_REGISTER_BITS.get(code >> 12, 0)
+
+
+def _restricted_can_id(can_id: int) -> bool:
+    return any(lo <= can_id <= hi for lo, hi in _RESTRICTED_CAN_IDS)
+
+
+def pdo_directions(var: ODVariable) -> tuple[bool, bool]:
+    """(mappable into a TPDO, mappable into an RPDO) of an object, from its EDS entry: it must
+    say PDOMapping=1; then ro/const/rwr go into TPDOs, wo/rww into RPDOs, rw into both."""
+    if not var.pdo_mappable:
+        return False, False
+    access = var.access_type
+    return access in ("ro", "const", "rw", "rwr"), access in ("wo", "rw", "rww")
 
 
 class MasterBusFaults(can.BusABC):
@@ -184,77 +276,561 @@ class MasterBusFaults(can.BusABC):
         self.inner.shutdown()
 
 
-class _SyncClockedNmt(NmtSlave):
-    """NMT slave whose heartbeat the simulator produces on SYNCs (not canopen's timer
-    thread), and which reports state changes."""
+# =========================================================================== the object dictionary
+class _SdoServer(SdoServer):
+    """canopen's SDO server protocol; its answers go through the drive (late, lost, silent)."""
 
-    def __init__(self, node_id: int, local_node, on_change: Callable[[int, int], None]):
-        super().__init__(node_id, local_node)
-        self._on_change = on_change
+    def __init__(self, node: canopen.LocalNode, respond: Callable[[bytes], None]):
+        super().__init__(COB_SDO_REQUEST + node.id, COB_SDO_RESPONSE + node.id, node)
+        self._respond = respond
 
-    def start_heartbeat(self, heartbeat_time_ms: int) -> None:
-        self._heartbeat_time_ms = heartbeat_time_ms
-
-    def stop_heartbeat(self) -> None:
-        self._heartbeat_time_ms = 0
-
-    def update_heartbeat(self) -> None:
-        pass
-
-    @property
-    def heartbeat_time_ms(self) -> int:
-        return self._heartbeat_time_ms
-
-    def on_command(self, can_id, data, timestamp):
-        old = self._state
-        super().on_command(can_id, data, timestamp)
-        if self._state != old:
-            self._on_change(old, self._state)
-
-
-class _SimNetwork(canopen.Network):
-    """The simulator's canopen network: sends nothing while the simulator is silent
-    (``bus_silence``), whichever part of canopen sends (SDO server, EMCY producer)."""
-
-    def __init__(self, bus: can.BusABC, muted: Callable[[], bool]):
-        super().__init__(bus)
-        self._muted = muted
-
-    def send_message(self, can_id: int, data: bytes, remote: bool = False) -> None:
-        if not self._muted():
-            super().send_message(can_id, data, remote)
+    def send_response(self, response) -> None:
+        self._respond(bytes(response))
 
 
 class _SimNode(canopen.LocalNode):
-    def __init__(self, node_id: int, od, on_nmt_change: Callable[[int, int], None]):
+    """The object dictionary and SDO server of one drive.  Beyond ``canopen.LocalNode``: a
+    sub-index of a VAR other than 0 does not exist (abort 0x06090011), a stored write is
+    reported (``after_write``), and an object range can be restored to its defaults."""
+
+    def __init__(self, node_id: int, od, respond: Callable[[bytes], None],
+                 after_write: Callable[[int, int, int], None]):
         super().__init__(node_id, od)
-        # LocalNode registered its own NmtSlave for 0x1017 writes: swap in the SYNC-clocked one.
+        # canopen's NmtSlave would start its own heartbeat thread on 0x1017: the drive produces it.
         self._write_callbacks.remove(self.nmt.on_write)
-        self.nmt = _SyncClockedNmt(self.id, self, on_nmt_change)
-        self.add_write_callback(self.nmt.on_write)
+        self.sdo = _SdoServer(self, respond)
+        self._after_write = after_write
+
+    def _find_object(self, index, subindex):
+        obj = super()._find_object(index, subindex)
+        if subindex != 0 and isinstance(self.object_dictionary[index], ODVariable):
+            raise SdoAbortedError(ABORT_NO_SUBINDEX)
+        return obj
+
+    def set_data(self, index: int, subindex: int, data: bytes, check_writable: bool = False) -> None:
+        super().set_data(index, subindex, data, check_writable)
+        self._after_write(index, subindex, self._find_object(index, subindex).decode_raw(data))
+
+    def variable(self, index: int, subindex: int = 0) -> ODVariable:
+        obj = self.object_dictionary[index]
+        return obj if isinstance(obj, ODVariable) else obj[subindex]
+
+    def restore_defaults(self, area: tuple[int, int]) -> None:
+        """Forget every value written to an index in ``area`` (lo, hi): the defaults hold again."""
+        for index in [i for i in self.data_store if area[0] <= i <= area[1]]:
+            del self.data_store[index]
 
 
-@dataclass
-class _Pdo:
-    cob_id: int
+def _apply_traits(od, traits: DriveTraits) -> None:
+    """The factory defaults and access types a personality changes in the EDS's dictionary."""
+    if traits.emcy_cob_id_const:
+        od[OD_COB_ID_EMCY].access_type = "const"
+    if traits.factory_tpdos:
+        for comm in FACTORY_TPDOS:
+            od[comm][PDO_COB_ID].default &= ~COB_INVALID
+            od[comm][PDO_EVENT_TIMER].default = FACTORY_EVENT_TIMER_MS
+    if not traits.rtr_allowed:
+        for comm in [i for i in od if _TPDO_COMM_AREA[0] <= i <= _TPDO_COMM_AREA[1]]:
+            od[comm][PDO_COB_ID].default |= COB_NO_RTR
+
+
+# =========================================================================== PDOs
+@dataclass(frozen=True, slots=True)
+class Pdo:
+    """One valid PDO as its communication and mapping parameters define it."""
+    comm_index: int
+    cob_id: int                              # the 11-bit identifier
+    transmission: int                        # 0..240 synchronous, 252/253 RTR, 254/255 event
+    objects: tuple[tuple[int, int], ...]     # (index, sub-index) of each mapped object
     layout: struct.Struct
-    objects: tuple[int, ...]
-    every_n_sync: int = 1
+    rtr_allowed: bool
+    inhibit_s: float = 0.0                   # TPDO: shortest time between two
+    event_timer_s: float = 0.0               # TPDO (event-driven): longest time between two
 
 
-class SimulatedAxisDrive:
-    """One simulated CiA 402 CSP drive (positions in counts, like a real drive)."""
+@dataclass(slots=True)
+class _RpdoChannel:
+    pdo: Pdo
+    pending: tuple[int, ...] | None = None   # received, to be actuated at the next SYNC
+
+
+@dataclass(slots=True)
+class _TpdoChannel:
+    pdo: Pdo
+    syncs: int = 0                           # SYNCs since the last transmission (types 1..240)
+    last_frame: bytes | None = None
+    last_sent_s: float = -math.inf
+    sampled: bytes | None = None             # type 252: the data sampled at the last SYNC
+
+
+class PdoParameters:
+    """The PDO communication and mapping parameters of one device by the CiA 301 rules: which
+    writes are refused with which abort code, and the valid PDOs they define."""
+
+    def __init__(self, node: _SimNode, traits: DriveTraits):
+        self.node = node
+        self.traits = traits
+        od = node.object_dictionary
+        self.rpdo_comms = [i for i in od if _RPDO_COMM_AREA[0] <= i <= _RPDO_COMM_AREA[1]]
+        self.tpdo_comms = [i for i in od if _TPDO_COMM_AREA[0] <= i <= _TPDO_COMM_AREA[1]]
+
+    def _value(self, index: int, subindex: int) -> int:
+        return self.node.variable(index, subindex).decode_raw(self.node.get_data(index, subindex))
+
+    def is_parameter(self, index: int) -> bool:
+        comm = index - PDO_MAPPING_OFFSET if index & PDO_MAPPING_OFFSET else index
+        return comm in self.rpdo_comms or comm in self.tpdo_comms
+
+    def write_problem(self, index: int, subindex: int, value: int) -> int | None:
+        """The abort code of a write (None: allowed).  A mapping is changed only while the PDO
+        is invalid and, for an entry, while sub 0 is 0 (else 0x08000022)."""
+        comm = index - PDO_MAPPING_OFFSET if index & PDO_MAPPING_OFFSET else index
+        tpdo = comm in self.tpdo_comms
+        current_cob = self._value(comm, PDO_COB_ID)
+        valid = not current_cob & COB_INVALID
+        if index == comm:
+            if subindex == PDO_COB_ID:
+                return self._cob_id_problem(tpdo, current_cob, value)
+            if subindex == PDO_TRANSMISSION_TYPE:
+                types = _TPDO_TYPES if tpdo and self.traits.rtr_allowed else (
+                    _TPDO_TYPES - _RTR_TYPES if tpdo else _RPDO_TYPES)
+                return None if value in types else ABORT_VALUE_RANGE
+            if subindex == PDO_INHIBIT_TIME and valid:
+                return ABORT_VALUE_RANGE         # not changed while the PDO exists
+            return None
+        if valid:
+            return ABORT_DEVICE_STATE
+        if subindex == 0:
+            return self._mapping_count_problem(index, tpdo, value)
+        if self._value(index, 0) != 0:
+            return ABORT_DEVICE_STATE
+        return None if value == 0 else self._mapping_entry_problem(tpdo, value)
+
+    def _cob_id_problem(self, tpdo: bool, current: int, value: int) -> int | None:
+        if value & (COB_FRAME_29BIT | _COB_ID_RESERVED):
+            return ABORT_VALUE_RANGE             # 11-bit identifiers only
+        if tpdo and not self.traits.rtr_allowed and not value & COB_NO_RTR:
+            return ABORT_VALUE_RANGE             # no RTR here: bit 30 must be 1
+        if value & COB_INVALID:
+            return None
+        if not current & COB_INVALID and (value ^ current) & _COB_ID_BITS_0_TO_29:
+            return ABORT_VALUE_RANGE             # bits 0..29 do not change while the PDO exists
+        if _restricted_can_id(value & COB_ID_MASK):
+            return ABORT_VALUE_RANGE
+        return None
+
+    def _mapping_count_problem(self, mapping: int, tpdo: bool, count: int) -> int | None:
+        if count == 0:
+            return None
+        if count not in self.node.object_dictionary[mapping]:
+            return ABORT_PDO_LENGTH
+        bits = 0
+        for k in range(1, count + 1):
+            entry = self._value(mapping, k)
+            problem = ABORT_NO_OBJECT if entry == 0 else self._mapping_entry_problem(tpdo, entry)
+            if problem is not None:
+                return problem
+            bits += entry & 0xFF
+        return ABORT_PDO_LENGTH if bits > PDO_MAX_BITS else None
+
+    def _mapping_entry_problem(self, tpdo: bool, entry: int) -> int | None:
+        index, subindex, bits = entry >> 16, (entry >> 8) & 0xFF, entry & 0xFF
+        od = self.node.object_dictionary
+        if index not in od:
+            return ABORT_NO_OBJECT
+        obj = od[index]
+        exists = subindex == 0 if isinstance(obj, ODVariable) else subindex in obj
+        if not exists:
+            return ABORT_NO_OBJECT
+        var = self.node.variable(index, subindex)
+        into_tpdo, into_rpdo = pdo_directions(var)
+        if not (into_tpdo if tpdo else into_rpdo) or bits != len(var):
+            return ABORT_NOT_MAPPABLE
+        return None
+
+    def valid_pdos(self, comms: Sequence[int]) -> list[Pdo]:
+        return [p for p in map(self._read, comms) if p is not None]
+
+    def _read(self, comm: int) -> Pdo | None:
+        cob = self._value(comm, PDO_COB_ID)
+        if cob & COB_INVALID:
+            return None
+        mapping = comm + PDO_MAPPING_OFFSET
+        objects, chars = [], "<"
+        for k in range(1, self._value(mapping, 0) + 1):
+            entry = self._value(mapping, k)
+            index, subindex = entry >> 16, (entry >> 8) & 0xFF
+            objects.append((index, subindex))
+            chars += _STRUCT_CHAR[self.node.variable(index, subindex).data_type]
+        record = self.node.object_dictionary[comm]
+        tpdo = comm in self.tpdo_comms
+        inhibit_s = self._value(comm, PDO_INHIBIT_TIME) * 100e-6 if tpdo and PDO_INHIBIT_TIME in record else 0.0
+        timer_s = self._value(comm, PDO_EVENT_TIMER) / 1000 if tpdo and PDO_EVENT_TIMER in record else 0.0
+        return Pdo(comm, cob & COB_ID_MASK, self._value(comm, PDO_TRANSMISSION_TYPE), tuple(objects),
+                   struct.Struct(chars), not cob & COB_NO_RTR, inhibit_s, timer_s)
+
+
+# =========================================================================== CiA 301
+class Cia301Slave:
+    """The CiA 301 side of one simulated device: NMT with boot-up and resets, the heartbeat
+    producer and consumer, EMCY on 0x1014, the SDO server (silent where CiA 301 says, answers
+    late or lost as the traits say), the PDO configuration by the CiA 301 procedure, and PDO
+    reception and transmission.  The application on top (:class:`SimulatedAxisDrive`)
+    implements the ``_application_*`` hooks, the live values and the cycle."""
+
+    def __init__(self, sim: "DriveSimulator", node_id: int, eds_path: Path, traits: DriveTraits):
+        self.sim = sim
+        self.node_id = node_id
+        self.traits = traits
+        od = canopen.import_od(str(eds_path), node_id)
+        _apply_traits(od, traits)
+        self.node = _SimNode(node_id, od, self._answer_sdo, self._after_write)
+        self.node.add_read_callback(self._read_live)
+        self.node.add_write_callback(self._check_write)
+        self.pdo_parameters = PdoParameters(self.node, traits)
+        self.nmt_state = NMT_INITIALISING
+        self._boots = 0                   # power-ons and resets: a boot-up of an older one is void
+        self.heartbeat_period_s = 0.0
+        self._next_beat_s: float | None = None
+        self.consumer_cob: int | None = None      # 0x700 + the producer's node id; None: off
+        self.consumer_time_s = 0.0
+        self.master_seen_s: float | None = None   # monitoring starts at the first heartbeat
+        self.master_lost = False
+        self.emcy_cob: int | None = None
+        self.sync_cob = COB_SYNC
+        self.last_sync_s: float | None = None
+        self.rpdos: dict[int, _RpdoChannel] = {}
+        self.tpdos: list[_TpdoChannel] = []
+        self._lose_answer_to = traits.lost_sdo_index
+        self._drop_answer = False
+        # Injected faults of the communication.
+        self.heartbeat_stopped = self.tpdo_stopped = self.rpdo_dropped = False
+        self.tpdo_delay = 0
+        self._delayed: deque[tuple[int, int, bytes]] = deque()
+        self.refuse_sdo: list[FaultSpec] = []
+
+    def value(self, index: int, subindex: int = 0) -> int:
+        """An object's value as the device holds it (live values included)."""
+        return self.node.variable(index, subindex).decode_raw(self.node.get_data(index, subindex))
+
+    # ------------------------------------------------------------------ NMT
+    def power_on(self) -> None:
+        """INITIALISATION for the boot time (silent), then the boot-up and PRE-OPERATIONAL."""
+        self._initialise(application=True, boot_time_s=self.traits.boot_time_s)
+
+    def _initialise(self, application: bool, boot_time_s: float) -> None:
+        if self.nmt_state == NMT_OPERATIONAL:
+            self._discard_rpdo_data()
+        self.nmt_state = NMT_INITIALISING
+        if application:
+            self.node.restore_defaults(_APPLICATION_AREA)
+            self._application_reset()
+        self.node.restore_defaults(_COMMUNICATION_AREA)
+        self._load_communication()
+        self._boots += 1
+        boot = self._boots
+        if boot_time_s > 0:
+            self.sim.defer(boot_time_s, lambda: self._boot_up(boot))
+        else:
+            self._boot_up(boot)
+
+    def _boot_up(self, boot: int) -> None:
+        if boot != self._boots or self.nmt_state != NMT_INITIALISING:
+            return
+        self.nmt_state = NMT_PRE_OPERATIONAL
+        self.sim.send(COB_HEARTBEAT + self.node_id, _BOOT_UP)
+        self._restart_heartbeat()
+        self._application_started()
+
+    def on_nmt(self, command: int) -> None:
+        """An NMT command for this node; a node in INITIALISATION is not on the bus yet."""
+        if self.nmt_state == NMT_INITIALISING:
+            return
+        if command in (NMT_RESET_NODE, NMT_RESET_COMMUNICATION):
+            self._connection_event()
+            node = command == NMT_RESET_NODE
+            self._initialise(application=node, boot_time_s=self.traits.boot_time_s if node else 0.0)
+            return
+        new = {NMT_START: NMT_OPERATIONAL, NMT_STOP: NMT_STOPPED,
+               NMT_ENTER_PRE_OPERATIONAL: NMT_PRE_OPERATIONAL}.get(command)
+        if new is None or new == self.nmt_state:
+            return
+        if self.nmt_state == NMT_OPERATIONAL:
+            self._discard_rpdo_data()
+        self.nmt_state = new
+        if new == NMT_OPERATIONAL:
+            for ch in self.tpdos:
+                ch.syncs, ch.last_frame, ch.last_sent_s, ch.sampled = 0, None, -math.inf, None
+        elif new == NMT_STOPPED:
+            self._connection_event()
+
+    def _discard_rpdo_data(self) -> None:
+        for ch in self.rpdos.values():
+            ch.pending = None
+
+    # ------------------------------------------------------------------ the device's clock
+    def tick(self, now_s: float) -> None:
+        """What runs on the device's own clock: heartbeat producer and consumer, event timers."""
+        self._produce_heartbeat(now_s)
+        self._consume_heartbeat(now_s)
+        if self.nmt_state == NMT_OPERATIONAL:
+            self._send_event_tpdos(now_s)
+
+    def _restart_heartbeat(self) -> None:
+        ms = self.value(OD_PRODUCER_HEARTBEAT)
+        self.heartbeat_period_s = ms / 1000
+        self._next_beat_s = self.sim.now_s + self.heartbeat_period_s if ms else None
+
+    def _produce_heartbeat(self, now_s: float) -> None:
+        if (self._next_beat_s is None or self.nmt_state == NMT_INITIALISING
+                or now_s + _EPS_S < self._next_beat_s):
+            return
+        if not self.heartbeat_stopped:
+            self.sim.send(COB_HEARTBEAT + self.node_id, bytes([self.nmt_state]))
+        self._next_beat_s += self.heartbeat_period_s
+        if self._next_beat_s < now_s:            # the clock jumped: no burst of late beats
+            self._next_beat_s = now_s + self.heartbeat_period_s
+
+    def _load_consumer(self) -> None:
+        entry = self.value(OD_CONSUMER_HEARTBEAT, 1)
+        time_ms = entry & 0xFFFF
+        self.consumer_cob = COB_HEARTBEAT + ((entry >> 16) & 0x7F) if time_ms else None
+        self.consumer_time_s = time_ms / 1000
+        self.master_seen_s, self.master_lost = None, False
+
+    def on_consumed_heartbeat(self, now_s: float) -> None:
+        """A heartbeat (of any NMT state) of the producer 0x1016 watches."""
+        if self.nmt_state != NMT_INITIALISING:
+            self.master_seen_s, self.master_lost = now_s, False
+
+    def _consume_heartbeat(self, now_s: float) -> None:
+        """No heartbeat for longer than the consumer time: EMCY 0x8130 and the 0x6007
+        reaction, once per episode."""
+        if (self.consumer_cob is None or self.master_seen_s is None or self.master_lost
+                or not now_s - self.master_seen_s > self.consumer_time_s + _EPS_S):
+            return
+        self.master_lost = True
+        self._heartbeat_lost()
+
+    # ------------------------------------------------------------------ EMCY, SDO
+    def send_emcy(self, code: int, register: int) -> None:
+        """An EMCY on the 0x1014 COB-ID, where CiA 301 lets one go (PRE-OPERATIONAL, OPERATIONAL)."""
+        if self.emcy_cob is not None and self.nmt_state in _NMT_SERVING:
+            self.sim.send(self.emcy_cob, struct.pack("<HB5x", code, register))
+
+    def on_sdo_request(self, data: bytes) -> None:
+        """An SDO request; silent in INITIALISATION and STOPPED, and to a frame of other length."""
+        if self.nmt_state not in _NMT_SERVING or len(data) != 8:
+            return
+        if (self._lose_answer_to is not None and data[0] & 0xE0 in SDO_INITIATE_REQUESTS
+                and int.from_bytes(data[1:3], "little") == self._lose_answer_to):
+            self._lose_answer_to = None          # lost once: the transfer is carried out unanswered
+            self._drop_answer = True
+        self.node.sdo.on_request(COB_SDO_REQUEST + self.node_id, data, 0.0)
+
+    def _answer_sdo(self, response: bytes) -> None:
+        if self._drop_answer:
+            self._drop_answer = False
+        elif self.traits.sdo_delay_s > 0:
+            self.sim.defer(self.traits.sdo_delay_s, lambda: self._send_sdo_answer(response))
+        else:
+            self._send_sdo_answer(response)
+
+    def _send_sdo_answer(self, response: bytes) -> None:
+        if self.nmt_state in _NMT_SERVING:
+            self.sim.send(COB_SDO_RESPONSE + self.node_id, response)
+
+    # ------------------------------------------------------------------ writes
+    def _check_write(self, index: int, subindex: int, od, data: bytes) -> None:
+        """Refuse a write before it is stored, with the CiA 301/402 abort code."""
+        for spec in self.refuse_sdo:
+            if spec.param is None or spec.param == index:
+                raise SdoAbortedError(ABORT_CANNOT_STORE)
+        value = od.decode_raw(data)
+        if self.pdo_parameters.is_parameter(index):
+            problem = self.pdo_parameters.write_problem(index, subindex, value)
+        elif index < _APPLICATION_AREA[0]:
+            problem = self._communication_write_problem(index, subindex, value)
+        else:
+            problem = self._application_write_problem(index, subindex, value)
+        if problem is not None:
+            raise SdoAbortedError(problem)
+
+    def _communication_write_problem(self, index: int, subindex: int, value: int) -> int | None:
+        if index == OD_COB_ID_SYNC and value & (COB_SYNC_GENERATOR | COB_FRAME_29BIT | _COB_ID_RESERVED):
+            return ABORT_VALUE_RANGE             # no SYNC producer here; 11-bit identifiers only
+        if index == OD_COB_ID_EMCY:
+            current = self.value(OD_COB_ID_EMCY)
+            if value & (COB_NO_RTR | COB_FRAME_29BIT | _COB_ID_RESERVED):
+                return ABORT_VALUE_RANGE
+            if not current & COB_INVALID and not value & COB_INVALID and (value ^ current) & COB_ID_MASK:
+                return ABORT_VALUE_RANGE         # the identifier of a valid EMCY does not change
+        if index == OD_CONSUMER_HEARTBEAT and subindex == 1 and value & 0xFFFF and (
+                value >> 24 or not 1 <= (value >> 16) & 0xFF <= 127):
+            return ABORT_VALUE_RANGE             # reserved bits set or no such node
+        return None
+
+    def _after_write(self, index: int, subindex: int, value: int) -> None:
+        """A stored write acts at once (parameters act when written)."""
+        if self.pdo_parameters.is_parameter(index):
+            self._load_pdos()
+            self.sim.routes_changed()
+        elif index == OD_PRODUCER_HEARTBEAT:
+            self._restart_heartbeat()
+        elif index == OD_CONSUMER_HEARTBEAT:
+            self._load_consumer()
+            self.sim.routes_changed()
+        elif index == OD_COB_ID_EMCY:
+            self._load_emcy()
+        elif index == OD_COB_ID_SYNC:
+            self.sync_cob = self.value(OD_COB_ID_SYNC) & COB_ID_MASK
+            self.sim.routes_changed()
+        else:
+            self._parameter_written(index, subindex, value)
+
+    def _load_communication(self) -> None:
+        self._load_pdos()
+        self._restart_heartbeat()
+        self._load_consumer()
+        self._load_emcy()
+        self.sync_cob = self.value(OD_COB_ID_SYNC) & COB_ID_MASK
+        self.sim.routes_changed()
+
+    def _load_emcy(self) -> None:
+        cob = self.value(OD_COB_ID_EMCY)
+        self.emcy_cob = None if cob & COB_INVALID else cob & COB_ID_MASK
+
+    def _load_pdos(self) -> None:
+        parameters = self.pdo_parameters
+        self.rpdos = {p.cob_id: _RpdoChannel(p) for p in parameters.valid_pdos(parameters.rpdo_comms)}
+        self.tpdos = [_TpdoChannel(p) for p in parameters.valid_pdos(parameters.tpdo_comms)]
+
+    # ------------------------------------------------------------------ PDO traffic
+    def on_rpdo(self, channel: _RpdoChannel, data: bytes) -> None:
+        """An RPDO (OPERATIONAL only): synchronous ones wait for the next SYNC, event-driven
+        ones act now; a length other than the mapping's is an EMCY and is not processed."""
+        if self.nmt_state != NMT_OPERATIONAL or self.rpdo_dropped:
+            return
+        size = channel.pdo.layout.size
+        if len(data) != size:
+            self.send_emcy(EMCY_PDO_LENGTH if len(data) < size else EMCY_PDO_LENGTH_EXCEEDED,
+                           ERROR_REGISTER_COMMUNICATION)
+            return
+        values = channel.pdo.layout.unpack(data)
+        if channel.pdo.transmission <= _SYNCHRONOUS_MAX:
+            channel.pending = values
+        else:
+            self._actuate(channel.pdo.objects, values)
+
+    def on_sync(self, sync_count: int) -> None:
+        """A SYNC (not processed in STOPPED): synchronous TPDOs sampled and sent, the RPDOs of
+        the last period actuated, then one cycle of the application."""
+        if self.nmt_state not in _NMT_SERVING:
+            return
+        self.last_sync_s = self.sim.now_s
+        operational = self.nmt_state == NMT_OPERATIONAL
+        if operational:
+            self._send_sync_tpdos(sync_count)
+            for ch in self.rpdos.values():
+                if ch.pending is not None:
+                    values, ch.pending = ch.pending, None
+                    self._actuate(ch.pdo.objects, values)
+        self._cycle(synced=True)
+        if operational:
+            self._send_event_tpdos(self.sim.now_s)
+        while self._delayed and self._delayed[0][0] <= sync_count:
+            _, cob, frame = self._delayed.popleft()
+            self.sim.send(cob, frame)
+
+    def _send_sync_tpdos(self, sync_count: int) -> None:
+        for ch in self.tpdos:
+            kind = ch.pdo.transmission
+            if 1 <= kind <= _SYNCHRONOUS_MAX:
+                ch.syncs += 1
+                if ch.syncs >= kind:
+                    ch.syncs = 0
+                    self._send_tpdo(ch, self._sample(ch.pdo), sync_count)
+            elif kind == 0:                       # acyclic synchronous: at the SYNC, if it changed
+                frame = self._sample(ch.pdo)
+                if frame != ch.last_frame:
+                    self._send_tpdo(ch, frame, sync_count)
+            elif kind == 252:
+                ch.sampled = self._sample(ch.pdo)
+
+    def _send_event_tpdos(self, now_s: float) -> None:
+        """Event-driven TPDOs (254/255): on a change of their data or when the event timer
+        runs out, never within the inhibit time."""
+        for ch in self.tpdos:
+            pdo = ch.pdo
+            if pdo.transmission < 254 or now_s - ch.last_sent_s + _EPS_S < pdo.inhibit_s:
+                continue
+            frame = self._sample(pdo)
+            if frame != ch.last_frame or (pdo.event_timer_s
+                                          and now_s - ch.last_sent_s + _EPS_S >= pdo.event_timer_s):
+                self._send_tpdo(ch, frame, self.sim.sync_count)
+
+    def on_remote_request(self, channel: _TpdoChannel) -> None:
+        """A remote frame on a TPDO's COB-ID: answered where RTR is allowed (bit 30 = 0)."""
+        if self.nmt_state != NMT_OPERATIONAL or not channel.pdo.rtr_allowed:
+            return
+        frame = channel.sampled if channel.pdo.transmission == 252 else self._sample(channel.pdo)
+        if frame is not None:
+            self._send_tpdo(channel, frame, self.sim.sync_count)
+
+    def _send_tpdo(self, channel: _TpdoChannel, frame: bytes, sync_count: int) -> None:
+        channel.last_frame, channel.last_sent_s = frame, self.sim.now_s
+        if self.tpdo_stopped:
+            return
+        if self.tpdo_delay:
+            self._delayed.append((sync_count + self.tpdo_delay, channel.pdo.cob_id, frame))
+        else:
+            self.sim.send(channel.pdo.cob_id, frame)
+
+    def _sample(self, pdo: Pdo) -> bytes:
+        return pdo.layout.pack(*[self._pdo_value(index, subindex) for index, subindex in pdo.objects])
+
+    # ------------------------------------------------------------------ the application's part
+    def _pdo_value(self, index: int, subindex: int) -> int:
+        return self.value(index, subindex)
+
+    def _read_live(self, index: int, subindex: int, od) -> int | None:
+        return None
+
+    def _application_reset(self) -> None:
+        """Reset application: the application's state as at power-on."""
+
+    def _application_started(self) -> None:
+        """The device is on the bus (boot-up sent)."""
+
+    def _application_write_problem(self, index: int, subindex: int, value: int) -> int | None:
+        return None
+
+    def _parameter_written(self, index: int, subindex: int, value: int) -> None:
+        """A written application object acts."""
+
+    def _actuate(self, objects: Sequence[tuple[int, int]], values: Sequence[int]) -> None:
+        """RPDO data reaches the application."""
+
+    def _cycle(self, synced: bool) -> None:
+        """One cycle of the application (``synced``: at a SYNC, else on the device's clock)."""
+
+    def _heartbeat_lost(self) -> None:
+        """The consumer missed the producer's heartbeat."""
+
+    def _connection_event(self) -> None:
+        """NMT stop or reset: the other 0x6007 events."""
+
+
+# =========================================================================== CiA 402
+class SimulatedAxisDrive(Cia301Slave):
+    """One simulated CiA 402 CSP drive (positions in counts, like a real drive): the power
+    state machine (the transition table only), the CSP motor model, the targets limited to
+    0x607D, the following-error and position-limit faults, the 0x6007 reaction."""
 
     def __init__(self, sim: "DriveSimulator", scale: AxisScale, *, max_velocity: float,
                  max_acceleration: float, bandwidth_hz: float, initial_q: float,
-                 eds_path: Path = EDS_PATH):
-        self.sim = sim
+                 eds_path: Path = EDS_PATH, traits: DriveTraits = STRICT_DRIVE):
         self.scale = scale
-        self.node_id = scale.node_id
-        self.node = _SimNode(scale.node_id, canopen.import_od(str(eds_path), scale.node_id),
-                             self._on_nmt_change)
-        self.node.add_read_callback(self._read_live)
-        self.node.add_write_callback(self._check_write)
         self.v_max = max_velocity * scale.counts_per_unit            # counts/s
         self.a_max = max_acceleration * scale.counts_per_unit        # counts/s^2
         self.omega = 2 * math.pi * bandwidth_hz
@@ -265,121 +841,111 @@ class SimulatedAxisDrive:
         # Position actual outside these faults the drive (EMCY 0x8612), a limit switch of sorts;
         # targets are limited to 0x607D (software limits, from the master) well before.
         self.hardware_limit_counts = (ends[0], ends[1])
-        self.software_limit_counts = (float(INT32_MIN), float(INT32_MAX))
-        self.target_limited = False
         self.position = float(scale.sign * initial_q * scale.counts_per_unit + scale.offset_counts)
         self.velocity = 0.0
-        self.state = PowerState.SWITCH_ON_DISABLED
-        self.rx = {OD_CONTROLWORD: 0, OD_TARGET_POSITION: round(self.position),
-                   OD_VELOCITY_OFFSET: 0}                  # latest RPDO values
-        self.controlword = 0
-        self.target = self.previous_target = self.position
-        self.velocity_offset = 0.0
-        self.following_bit = False
-        self.limit_bit = False
-        self.error_code = 0
-        self.period_s = sim.t_s
-        self.window_counts = float("inf")
-        self.quick_stop_option = 2
-        self.quick_stop_decel = self.a_max
-        self.rpdos: dict[int, _Pdo] = {}
-        self.tpdos: list[_Pdo] = []
-        self.heartbeat_every = 0
-        # Supervision of the master (0x1016 consumer, 0x6007 reaction).
-        self.consumer_cob: int | None = None     # 0x700 + the producer's node id; None: off
-        self.consumer_time_s = 0.0
-        self.abort_option = ABORT_CONNECTION_FAULT
-        self.master_seen_s: float | None = None  # monitoring starts at the first heartbeat
-        self.master_lost = False
-        self.connection_stop = False             # quick stop by connection loss: latched
-        # Injected faults.
-        self.stalled = self.heartbeat_stopped = self.tpdo_stopped = self.rpdo_dropped = False
-        self.tpdo_delay = 0
-        self._delayed: deque[tuple[int, int, bytes]] = deque()
-        self.refuse_sdo: list[FaultSpec] = []
+        self.stalled = False                     # injected: the motor does not move
+        self._power_on_fault = traits.power_on_fault
+        self._first_enable_pending = traits.first_enable_s > 0
+        super().__init__(sim, scale.node_id, eds_path, traits)
+        self._live: dict[int, Callable[[], int]] = {
+            OD_STATUSWORD: self.statusword, OD_POSITION_ACTUAL: self.position_counts,
+            OD_VELOCITY_ACTUAL: self.velocity_counts, OD_ERROR_CODE: lambda: self.error_code,
+            OD_ERROR_REGISTER: lambda: error_register_of(self.error_code),
+            OD_CONTROLWORD: lambda: self.controlword, OD_TARGET_POSITION: lambda: self.demand_counts,
+            OD_VELOCITY_OFFSET: lambda: self.demand_velocity_offset,
+            OD_MODES_OF_OPERATION: lambda: self.mode, OD_MODES_OF_OPERATION_DISPLAY: lambda: self.mode}
+        self._application_reset()
 
     # ------------------------------------------------------------------ object dictionary
     def _read_live(self, index: int, subindex: int, od) -> int | None:
-        live = {OD_STATUSWORD: self.statusword, OD_POSITION_ACTUAL: self.position_counts,
-                OD_VELOCITY_ACTUAL: self.velocity_counts, OD_ERROR_CODE: lambda: self.error_code,
-                OD_CONTROLWORD: lambda: self.controlword,
-                OD_TARGET_POSITION: lambda: round(self.target),
-                OD_ERROR_REGISTER: lambda: ERROR_REGISTER_GENERIC if self.error_code else 0}
-        if index == OD_MODES_OF_OPERATION_DISPLAY:
-            return self.node.sdo[OD_MODES_OF_OPERATION].raw
-        getter = live.get(index)
-        return getter() if getter else None
+        getter = self._live.get(index)
+        return getter() if getter is not None else None
 
-    def _check_write(self, index: int, subindex: int, od, data: bytes) -> None:
-        for spec in self.refuse_sdo:
-            if spec.param is None or spec.param == index:
-                raise SdoAbortedError(ABORT_CANNOT_STORE)
-        value = od.decode_raw(data)
+    def _pdo_value(self, index: int, subindex: int) -> int:
+        getter = self._live.get(index)
+        return getter() if getter is not None else self.value(index, subindex)
+
+    def _application_write_problem(self, index: int, subindex: int, value: int) -> int | None:
         if index == OD_MODES_OF_OPERATION and value != MODE_CSP:
-            raise SdoAbortedError(ABORT_VALUE_RANGE)    # this drive only does CSP
-        if (index in OD_RPDO_COMM + OD_TPDO_COMM and subindex == PDO_TRANSMISSION_TYPE
-                and value not in _TRANSMISSION_SYNCHRONOUS):
-            raise SdoAbortedError(ABORT_VALUE_RANGE)    # synchronous PDOs only
-        if index in _RPDO_MAPPING + _TPDO_MAPPING and subindex >= 1 and value:
-            allowed = _RPDO_OBJECTS if index in _RPDO_MAPPING else _TPDO_OBJECTS
-            index_mapped, sub_mapped, bits = value >> 16, (value >> 8) & 0xFF, value & 0xFF
-            if (index_mapped not in allowed or sub_mapped != 0
-                    or bits != len(self.node.object_dictionary[index_mapped])):
-                raise SdoAbortedError(ABORT_NOT_MAPPABLE)
+            return ABORT_VALUE_RANGE             # this drive only does CSP
         if index == OD_INTERPOLATION_PERIOD and subindex == 1 and value == 0:
-            raise SdoAbortedError(ABORT_VALUE_RANGE)
+            return ABORT_VALUE_RANGE
         if (index == OD_ABORT_CONNECTION_OPTION
                 and not ABORT_CONNECTION_NO_ACTION <= value <= ABORT_CONNECTION_QUICK_STOP):
-            raise SdoAbortedError(ABORT_VALUE_RANGE)    # no manufacturer-specific codes here
-        if index == OD_CONSUMER_HEARTBEAT and subindex == 1 and value & 0xFFFF and (
-                value >> 24 or not 1 <= (value >> 16) & 0xFF <= 127):
-            raise SdoAbortedError(ABORT_VALUE_RANGE)    # reserved bits set or no such node
+            return ABORT_VALUE_RANGE             # no manufacturer-specific codes here
+        if index == OD_QUICK_STOP_OPTION and not 0 <= value <= 8:
+            return ABORT_VALUE_RANGE
+        return None
 
-    def _od(self, index: int, subindex: int | None = None) -> int:
-        obj = self.node.sdo[index]
-        return (obj if subindex is None else obj[subindex]).raw
+    def _parameter_written(self, index: int, subindex: int, value: int) -> None:
+        if index == OD_CONTROLWORD:
+            self.command(value)                  # by SDO as by PDO
+        elif index == OD_TARGET_POSITION:
+            self.demand_counts = value           # the target from the next cycle on, as by PDO
+        elif index == OD_VELOCITY_OFFSET:
+            self.demand_velocity_offset = value
+        elif index == OD_MODES_OF_OPERATION:
+            self.mode = value
+        elif index == OD_INTERPOLATION_PERIOD:
+            self.period_s = self.value(index, 1) * 10.0 ** self.value(index, 2)
+        elif index == OD_FOLLOWING_ERROR_WINDOW:
+            self.window_counts = math.inf if value == FOLLOWING_WINDOW_OFF else float(value)
+        elif index == OD_QUICK_STOP_OPTION:
+            self.quick_stop_option = value
+        elif index == OD_QUICK_STOP_DECELERATION:
+            self.quick_stop_decel = float(value) or self.a_max
+        elif index == OD_SOFTWARE_POSITION_LIMIT:
+            self.software_limit_counts = (float(self.value(index, 1)), float(self.value(index, 2)))
+        elif index == OD_ABORT_CONNECTION_OPTION:
+            self.abort_option = value
 
-    def _pdo(self, comm: int) -> _Pdo | None:
-        cob = self._od(comm, PDO_COB_ID)
-        if cob & COB_INVALID:
-            return None
-        mapping = comm + PDO_MAPPING_OFFSET
-        objects, chars = [], "<"
-        for k in range(1, self._od(mapping, 0) + 1):
-            entry = self._od(mapping, k)
-            var = self.node.object_dictionary[entry >> 16]
-            objects.append(entry >> 16)
-            chars += _STRUCT_CHAR[var.data_type]
-        return _Pdo(cob & COB_ID_MASK, struct.Struct(chars), tuple(objects),
-                    self._od(comm, PDO_TRANSMISSION_TYPE))
+    def _application_reset(self) -> None:
+        """Power-on state of the application; the motor stays where it is."""
+        self.state = PowerState.NOT_READY_TO_SWITCH_ON
+        self.controlword = 0
+        self.demand_counts = max(INT32_MIN, min(INT32_MAX, round(self.position)))
+        self.demand_velocity_offset = 0
+        self.target = self.previous_target = self.position
+        self.velocity_offset = 0.0
+        self.following_bit = self.limit_bit = self.target_limited = False
+        self.error_code = 0
+        self.connection_stop = False             # quick stop by connection loss: latched
+        self._enable_since_s: float | None = None
+        self.mode = self.node.variable(OD_MODES_OF_OPERATION).default
+        for index, subindex in ((OD_INTERPOLATION_PERIOD, 1), (OD_FOLLOWING_ERROR_WINDOW, 0),
+                                (OD_QUICK_STOP_OPTION, 0), (OD_QUICK_STOP_DECELERATION, 0),
+                                (OD_SOFTWARE_POSITION_LIMIT, 1), (OD_ABORT_CONNECTION_OPTION, 0)):
+            self._parameter_written(index, subindex, self.value(index, subindex))
+        # The demand of the last SYNCs: the target acts demand_latency_syncs after the next SYNC.
+        self._demands = deque([(self.demand_counts, 0)] * (self.traits.demand_latency_syncs + 1),
+                              maxlen=self.traits.demand_latency_syncs + 1)
 
-    def _on_nmt_change(self, old: int, new: int) -> None:
-        if new == NMT_BOOT_UP:             # reset: boot-up, then pre-operational on its own
-            self.node.nmt.send_command(NMT_ENTER_PRE_OPERATIONAL)
-        if new != NMT_OPERATIONAL:
+    def _application_started(self) -> None:
+        """Transition 1 (NOT READY TO SWITCH ON -> SWITCH ON DISABLED), or FAULT at power-on."""
+        if self.state is not PowerState.NOT_READY_TO_SWITCH_ON:
             return
-        # Entering OPERATIONAL: take the configuration the master wrote.
-        value, index = self._od(OD_INTERPOLATION_PERIOD, 1), self._od(OD_INTERPOLATION_PERIOD, 2)
-        self.period_s = value * 10.0 ** index
-        self.window_counts = float(self._od(OD_FOLLOWING_ERROR_WINDOW))
-        self.quick_stop_option = self._od(OD_QUICK_STOP_OPTION)
-        self.quick_stop_decel = float(self._od(OD_QUICK_STOP_DECELERATION)) or self.a_max
-        hb_ms = self.node.nmt.heartbeat_time_ms or self._od(OD_PRODUCER_HEARTBEAT)
-        self.heartbeat_every = max(1, round(hb_ms / 1000 / self.period_s)) if hb_ms else 0
-        self.software_limit_counts = (float(self._od(OD_SOFTWARE_POSITION_LIMIT, 1)),
-                                      float(self._od(OD_SOFTWARE_POSITION_LIMIT, 2)))
-        self.abort_option = self._od(OD_ABORT_CONNECTION_OPTION)
-        consumer = self._od(OD_CONSUMER_HEARTBEAT, 1)
-        self.consumer_cob = COB_HEARTBEAT + ((consumer >> 16) & 0x7F) if consumer & 0xFFFF else None
-        self.consumer_time_s = (consumer & 0xFFFF) / 1000
-        self.master_seen_s, self.master_lost = None, False
-        self.rpdos = {p.cob_id: p for p in map(self._pdo, OD_RPDO_COMM) if p}
-        self.tpdos = [p for p in map(self._pdo, OD_TPDO_COMM) if p]
-        self.sim.routes_changed()
+        if self._power_on_fault is None:
+            self.state = PowerState.SWITCH_ON_DISABLED
+            return
+        code, self._power_on_fault = self._power_on_fault, None
+        self.state = PowerState.FAULT            # its reaction ended during INITIALISATION: at rest
+        self.error_code = code
+        self.send_emcy(code, error_register_of(code))
+
+    def _actuate(self, objects: Sequence[tuple[int, int]], values: Sequence[int]) -> None:
+        for (index, _), value in zip(objects, values, strict=True):
+            if index == OD_CONTROLWORD:
+                self.command(value)
+            elif index == OD_TARGET_POSITION:
+                self.demand_counts = value
+            elif index == OD_VELOCITY_OFFSET:
+                self.demand_velocity_offset = value
+            elif index == OD_MODES_OF_OPERATION and value == MODE_CSP:
+                self.mode = value
 
     # ------------------------------------------------------------------ live values
     def statusword(self) -> int:
-        sw = REPORTED_STATUSWORD.get(self.state, 0)
+        sw = _STATUSWORD[self.state]
         if self.following_bit:
             sw |= SW_FOLLOWING_ERROR
         if self.limit_bit or self.target_limited:
@@ -392,41 +958,103 @@ class SimulatedAxisDrive:
     def velocity_counts(self) -> int:
         return max(INT32_MIN, min(INT32_MAX, round(self.velocity)))
 
-    # ------------------------------------------------------------------ frames
-    def on_rpdo(self, pdo: _Pdo, data: bytes) -> None:
-        if self.rpdo_dropped:
-            return
-        if len(data) != pdo.layout.size:
-            self.node.emcy.send(EMCY_PDO_LENGTH, ERROR_REGISTER_COMMUNICATION)
-            return
-        self.rx.update(zip(pdo.objects, pdo.layout.unpack(data), strict=True))
+    # ------------------------------------------------------------------ CiA 402 state machine
+    def command(self, controlword: int) -> None:
+        """A controlword reaches the drive (RPDO at the SYNC, or SDO): the fault reset acts on
+        the rising edge of bit 7 only; every other command by the transition table."""
+        rising = controlword & CW_BIT_FAULT_RESET and not self.controlword & CW_BIT_FAULT_RESET
+        self.controlword = controlword
+        if rising and self.state is PowerState.FAULT:
+            self._enter(PowerState.SWITCH_ON_DISABLED)             # transition 15
+            self.following_bit = self.limit_bit = False
+            self.error_code = 0
+            self.send_emcy(0x0000, 0)                              # error reset
+        self._evaluate()
 
-    def on_sync(self, sync_count: int) -> None:
-        operational = self.node.nmt._state == NMT_OPERATIONAL
-        if operational:
-            # Synchronous RPDOs act on SYNC: latch what arrived since the last one.
-            self._step_state(self.rx[OD_CONTROLWORD])
-            self.previous_target = self.target
-            self.target = self._limited_target(self.rx[OD_TARGET_POSITION])
-            self.velocity_offset = float(self.rx[OD_VELOCITY_OFFSET])
-            self._step_motor()
-            self._check_limits()
-            for pdo in self.tpdos:
-                if sync_count % pdo.every_n_sync == 0 and not self.tpdo_stopped:
-                    values = {OD_STATUSWORD: self.statusword(),
-                              OD_POSITION_ACTUAL: self.position_counts(),
-                              OD_VELOCITY_ACTUAL: self.velocity_counts(),
-                              OD_ERROR_CODE: self.error_code, OD_MODES_OF_OPERATION_DISPLAY: MODE_CSP}
-                    frame = pdo.layout.pack(*(values[o] for o in pdo.objects))
-                    if self.tpdo_delay:
-                        self._delayed.append((sync_count + self.tpdo_delay, pdo.cob_id, frame))
-                    else:
-                        self.sim.send(pdo.cob_id, frame)
-            while self._delayed and self._delayed[0][0] <= sync_count:
-                _, cob, frame = self._delayed.popleft()
-                self.sim.send(cob, frame)
-        if self.heartbeat_every and not self.heartbeat_stopped and sync_count % self.heartbeat_every == 0:
-            self.sim.send(COB_HEARTBEAT + self.node_id, bytes([self.node.nmt._state]))
+    def _evaluate(self) -> None:
+        # Twice: switch on + enable operation from READY TO SWITCH ON is transitions 3 and 4.
+        for _ in range(2):
+            new = self._next_state()
+            if new is self.state:
+                return
+            self._enter(new)
+
+    def _next_state(self) -> PowerState:
+        """The state the controlword commands from the present one (CiA 402 transition table)."""
+        cw, s, S = self.controlword, self.state, PowerState
+        if not (s is S.SWITCHED_ON and cw & 0x8F == 0x0F):
+            self._enable_since_s = None
+        if s in (S.NOT_READY_TO_SWITCH_ON, S.FAULT_REACTION_ACTIVE, S.FAULT) or cw & CW_BIT_FAULT_RESET:
+            return s                             # automatic transitions only; bit 7: fault reset
+        if not cw & CW_BIT_ENABLE_VOLTAGE:
+            return S.SWITCH_ON_DISABLED          # disable voltage: 7, 9, 10, 12
+        if not cw & CW_BIT_QUICK_STOP:           # quick stop: 11; 7, 10
+            if s is S.OPERATION_ENABLED:
+                return S.QUICK_STOP_ACTIVE
+            return S.SWITCH_ON_DISABLED if s in (S.READY_TO_SWITCH_ON, S.SWITCHED_ON) else s
+        if s is S.QUICK_STOP_ACTIVE:             # 16, if 0x605A lets it and not latched
+            enable = cw & CW_BIT_SWITCH_ON and cw & CW_BIT_ENABLE_OPERATION
+            return (S.OPERATION_ENABLED if enable and 5 <= self.quick_stop_option <= 8
+                    and not self.connection_stop else s)
+        if not cw & CW_BIT_SWITCH_ON:            # shutdown: 2, 6, 8
+            return S.READY_TO_SWITCH_ON if s in (S.SWITCH_ON_DISABLED, S.SWITCHED_ON,
+                                                 S.OPERATION_ENABLED) else s
+        if not cw & CW_BIT_ENABLE_OPERATION:     # switch on: 3; disable operation: 5
+            return S.SWITCHED_ON if s in (S.READY_TO_SWITCH_ON, S.OPERATION_ENABLED) else s
+        if s is S.READY_TO_SWITCH_ON:            # switch on + enable operation: 3 (+ 4)
+            return S.SWITCHED_ON
+        if s is S.SWITCHED_ON:                   # enable operation: 4
+            return S.OPERATION_ENABLED if self._enable_ready() else s
+        return s
+
+    def _enable_ready(self) -> bool:
+        """Transition 4 may happen now (slow_enable: the first one takes first_enable_s)."""
+        if not self._first_enable_pending:
+            return True
+        now = self.sim.now_s
+        if self._enable_since_s is None:
+            self._enable_since_s = now
+        if now - self._enable_since_s + _EPS_S < self.traits.first_enable_s:
+            return False
+        self._first_enable_pending = False
+        return True
+
+    def _enter(self, state: PowerState) -> None:
+        self.state = state
+        if state is PowerState.SWITCH_ON_DISABLED:
+            self.connection_stop = False
+
+    def fault(self, code: int) -> None:
+        """FAULT REACTION ACTIVE (braking on 0x6085), then FAULT at rest; the EMCY goes now."""
+        if self.state in (PowerState.FAULT, PowerState.FAULT_REACTION_ACTIVE):
+            return
+        self.state = PowerState.FAULT_REACTION_ACTIVE
+        self.error_code = code
+        self.send_emcy(code, error_register_of(code))
+
+    def fault_position_limit(self) -> None:
+        self.limit_bit = True
+        self.fault(EMCY_POSITION_LIMIT)
+
+    # ------------------------------------------------------------------ the cycle
+    def _cycle(self, synced: bool) -> None:
+        """One interpolation cycle: time-based transitions, the target (at a SYNC the demand of
+        demand_latency_syncs ago; without SYNC the last one held), the motor, the limits."""
+        self._evaluate()
+        self.previous_target = self.target
+        if synced:
+            self._demands.append((self.demand_counts, self.demand_velocity_offset))
+            counts, offset = self._demands[0]
+            self.target = self._limited_target(counts)
+            self.velocity_offset = float(offset)
+        else:
+            self.velocity_offset = 0.0
+        self._step_motor()
+        self._check_limits()
+
+    def free_cycle(self) -> None:
+        """One cycle on the drive's own clock, when the SYNC is lost: the last target is held."""
+        self._cycle(synced=False)
 
     def _limited_target(self, counts: int) -> float:
         """The target limited to 0x607D, with statusword bit 11 (internal limit active) while
@@ -437,93 +1065,14 @@ class SimulatedAxisDrive:
             return float(counts)
         return max(min(lo, self.position), min(max(hi, self.position), float(counts)))
 
-    def free_cycle(self) -> None:
-        """One interpolation cycle on the drive's own clock, when the SYNC is lost: the last
-        target is held (no new RPDO is latched, no TPDO is sent), the motor and the limits run."""
-        if self.node.nmt._state != NMT_OPERATIONAL:
-            return
-        self.previous_target = self.target
-        self.velocity_offset = 0.0
-        self._step_motor()
-        self._check_limits()
-
-    # ------------------------------------------------------------------ supervision of the master
-    def on_master_heartbeat(self, now_s: float) -> None:
-        self.master_seen_s = now_s
-        self.master_lost = False
-
-    def supervise(self, now_s: float) -> None:
-        """Heartbeat consumer (0x1016): no master heartbeat for longer than the consumer
-        time -> EMCY 0x8130 and the 0x6007 reaction, once per episode."""
-        if (self.consumer_cob is None or self.master_seen_s is None or self.master_lost
-                or not now_s - self.master_seen_s > self.consumer_time_s + 1e-9):
-            return
-        self.master_lost = True
-        self.connection_lost()
-
-    def connection_lost(self) -> None:
-        """The 0x6007 abort connection reaction: 0 none, 1 fault, 2 disable voltage, 3 quick stop."""
-        option, S = self.abort_option, PowerState
-        if option == ABORT_CONNECTION_FAULT:
-            self.fault(EMCY_HEARTBEAT)
-            return
-        self.node.emcy.send(EMCY_HEARTBEAT, ERROR_REGISTER_COMMUNICATION)
-        if self.state is S.FAULT or option == ABORT_CONNECTION_NO_ACTION:
-            return
-        if (option == ABORT_CONNECTION_DISABLE_VOLTAGE
-                or self.state in (S.READY_TO_SWITCH_ON, S.SWITCHED_ON)):
-            self.state = S.SWITCH_ON_DISABLED        # what the disable voltage / quick stop command does there
-        elif self.state in (S.OPERATION_ENABLED, S.QUICK_STOP_ACTIVE):
-            self.state = S.QUICK_STOP_ACTIVE
-            # Latched: a master whose heartbeat was lost does not re-enable the drive with a
-            # stale 0x0F (transition 16); only disable voltage and a new enable sequence do.
-            self.connection_stop = True
-
-    # ------------------------------------------------------------------ CiA 402
-    def _step_state(self, cw: int) -> None:
-        rising_reset = cw & CW_BIT_FAULT_RESET and not self.controlword & CW_BIT_FAULT_RESET
-        self.controlword = cw
-        s, S = self.state, PowerState
-        if s is S.FAULT:
-            if rising_reset:
-                self.state = S.SWITCH_ON_DISABLED
-                self.connection_stop = False
-                self.following_bit = self.limit_bit = False
-                self.error_code = 0
-                self.node.emcy.reset()
-            return
-        if not cw & CW_BIT_ENABLE_VOLTAGE:                  # disable voltage
-            self.connection_stop = False
-            if s is not S.SWITCH_ON_DISABLED:
-                self.state = S.SWITCH_ON_DISABLED
-        elif not cw & CW_BIT_QUICK_STOP:                    # quick stop
-            if s is S.OPERATION_ENABLED:
-                self.state = S.QUICK_STOP_ACTIVE
-            elif s in (S.READY_TO_SWITCH_ON, S.SWITCHED_ON):
-                self.state = S.SWITCH_ON_DISABLED
-        elif cw & CW_BIT_FAULT_RESET:
-            pass                                            # fault reset outside FAULT: no command
-        elif not cw & CW_BIT_SWITCH_ON:                     # shutdown
-            if s in (S.SWITCH_ON_DISABLED, S.SWITCHED_ON, S.OPERATION_ENABLED):
-                self.state = S.READY_TO_SWITCH_ON
-        elif not cw & CW_BIT_ENABLE_OPERATION:              # switch on / disable operation
-            if s in (S.READY_TO_SWITCH_ON, S.OPERATION_ENABLED):
-                self.state = S.SWITCHED_ON
-        else:                                               # enable operation
-            if s is S.SWITCHED_ON or (s is S.QUICK_STOP_ACTIVE and 5 <= self.quick_stop_option <= 8
-                                      and not self.connection_stop):
-                self.state = S.OPERATION_ENABLED
-            elif s is S.READY_TO_SWITCH_ON:
-                self.state = S.SWITCHED_ON
-
     def _step_motor(self) -> None:
-        dt = self.period_s
-        if self.state is PowerState.OPERATION_ENABLED:
+        dt, S = self.period_s, PowerState
+        if self.state is S.OPERATION_ENABLED and self.mode == MODE_CSP:
             if self.stalled:
                 self.velocity = 0.0
                 return
             # Position loop of the bandwidth, x' = omega (r - x) + v_ff, solved exactly over
-            # one period with the target r interpolated linearly from the previous SYNC's
+            # one period with the target r interpolated linearly from the previous cycle's
             # (as a CSP drive does with 0x60C2); then the acceleration and velocity limits.
             slope = (self.target - self.previous_target) / dt
             offset = (self.velocity_offset - slope) / self.omega
@@ -536,9 +1085,11 @@ class SimulatedAxisDrive:
             # Every other state brakes on the quick-stop deceleration (0x6085).
             dv = min(abs(self.velocity), self.quick_stop_decel * dt)
             self.velocity -= math.copysign(dv, self.velocity)
-            if (self.state is PowerState.QUICK_STOP_ACTIVE and self.velocity == 0.0
-                    and self.quick_stop_option in (1, 2)):
-                self.state = PowerState.SWITCH_ON_DISABLED
+            if self.velocity == 0.0:
+                if self.state is S.QUICK_STOP_ACTIVE and self.quick_stop_option <= 4:
+                    self._enter(S.SWITCH_ON_DISABLED)          # transition 12 at rest (0x605A 0..4)
+                elif self.state is S.FAULT_REACTION_ACTIVE:
+                    self.state = S.FAULT                        # transition 14: the reaction ended
         self.position += self.velocity * dt
 
     def _check_limits(self) -> None:
@@ -550,17 +1101,40 @@ class SimulatedAxisDrive:
         elif not self.hardware_limit_counts[0] <= self.position <= self.hardware_limit_counts[1]:
             self.fault_position_limit()
 
-    def fault_position_limit(self) -> None:
-        self.limit_bit = True
-        self.fault(EMCY_POSITION_LIMIT)
+    # ------------------------------------------------------------------ supervision
+    def tick(self, now_s: float) -> None:
+        super().tick(now_s)
+        periods = self.traits.sync_watchdog_periods
+        if (periods is not None and self.state is PowerState.OPERATION_ENABLED
+                and self.last_sync_s is not None
+                and now_s - self.last_sync_s > (periods + 0.5) * self.period_s):
+            self.fault(EMCY_COMMUNICATION)       # the SYNC watchdog
 
-    def fault(self, code: int) -> None:
-        """Enter FAULT and send the EMCY (error register bit 0: generic error)."""
-        if self.state is PowerState.FAULT:
+    def _heartbeat_lost(self) -> None:
+        if self.abort_option == ABORT_CONNECTION_FAULT and self.state in _POWER_STAGE_ON:
+            self.fault(EMCY_HEARTBEAT)           # the fault's EMCY is the heartbeat one
             return
-        self.state = PowerState.FAULT
-        self.error_code = code
-        self.node.emcy.send(code, ERROR_REGISTER_GENERIC)
+        self.send_emcy(EMCY_HEARTBEAT, ERROR_REGISTER_COMMUNICATION)
+        self._abort_connection(EMCY_HEARTBEAT)
+
+    def _connection_event(self) -> None:
+        self._abort_connection(EMCY_COMMUNICATION)
+
+    def _abort_connection(self, code: int) -> None:
+        """The 0x6007 reaction (0 none, 1 fault, 2 disable voltage, 3 quick stop), where the
+        power stage is on (SWITCHED ON, OPERATION ENABLED, QUICK STOP ACTIVE)."""
+        option, S = self.abort_option, PowerState
+        if self.state not in _POWER_STAGE_ON or option == ABORT_CONNECTION_NO_ACTION:
+            return
+        if option == ABORT_CONNECTION_FAULT:
+            self.fault(code)
+        elif option == ABORT_CONNECTION_DISABLE_VOLTAGE or self.state is S.SWITCHED_ON:
+            self._enter(S.SWITCH_ON_DISABLED)   # what the disable voltage / quick stop command does there
+        else:
+            self._enter(S.QUICK_STOP_ACTIVE)
+            # Latched: a master whose heartbeat was lost does not re-enable the drive with a
+            # stale 0x0F (transition 16); only disable voltage and a new enable sequence do.
+            self.connection_stop = True
 
     def apply_fault(self, spec: FaultSpec) -> None:
         kind = spec.kind
@@ -580,10 +1154,12 @@ class SimulatedAxisDrive:
             self.fault_position_limit()
 
 
+# =========================================================================== the bus
 class DriveSimulator:
     """The four simulated drives on one python-can bus (see the module docstring)."""
 
     def __init__(self, cfg, bus: can.BusABC, *, faults: Iterable[FaultSpec] = (),
+                 personalities: Iterable[PersonalitySpec] = (),
                  initial_q: Sequence[float] | None = None, eds_path: Path = EDS_PATH,
                  tick_source: Callable[[], int] | None = None,
                  master_bus: MasterBusFaults | None = None):
@@ -599,30 +1175,36 @@ class DriveSimulator:
             initial_q = [(lo + hi) / 2 for lo, hi in cfg.limits.joints.position]
         if len(initial_q) != len(scales):
             raise ValueError(f"initial_q: expected {len(scales)} positions, got {len(initial_q)}")
+        self.personalities = tuple(personalities)
+        nodes = sorted(s.node_id for s in scales)
+        for spec in self.personalities:
+            if spec.node_id is not None and spec.node_id not in nodes:
+                raise PersonalitySpecError(f"personality {format_personality(spec)!r}",
+                                           f"node {spec.node_id} is not a simulated drive (nodes: {nodes})")
         self.silent = False
-        self.network = _SimNetwork(bus, lambda: self.silent)
-        sim = cfg.simulator
-        self.drives = [SimulatedAxisDrive(self, s, max_velocity=sim.max_velocity[i],
-                                          max_acceleration=sim.max_acceleration[i],
-                                          bandwidth_hz=sim.bandwidth_hz, initial_q=initial_q[i],
-                                          eds_path=eds_path)
-                       for i, s in enumerate(scales)]
-        for d in self.drives:
-            self.network[d.node_id] = d.node
-        self._by_node = {d.node_id: d for d in self.drives}
-        self._canopen_ids = {COB_NMT} | {COB_SDO_REQUEST + d.node_id for d in self.drives}
-        self._rpdo_routes: dict[int, tuple[SimulatedAxisDrive, _Pdo]] = {}
-        self.pending_faults: list[FaultSpec] = []
-        self.applied_faults: list[tuple[int, FaultSpec]] = []    # (tick, spec)
         self.sync_count = 0
         self.frames_sent = 0
         # The drives' own clock (s): stepped, one period per service() (= per SYNC the master
-        # sends); real time, the wall clock.  Heartbeat consumers and SYNC loss run on it.
+        # sends); real time, the wall clock.  Heartbeats, consumers and SYNC loss run on it.
         self.now_s = 0.0
         self._periods = 0
         self._last_sync_s: float | None = None
-        self._last_cycle_s = 0.0
-        self._consumers: dict[int, list[SimulatedAxisDrive]] = {}
+        self._last_cycle_s: float | None = None
+        self._deferred: list[tuple[float, int, Callable[[], None]]] = []   # on the wall clock
+        self._deferred_order = itertools.count()
+        self._routes = _Routes()
+        sim = cfg.simulator
+        self.drives: list[SimulatedAxisDrive] = []
+        self.drives = [SimulatedAxisDrive(self, s, max_velocity=sim.max_velocity[i],
+                                          max_acceleration=sim.max_acceleration[i],
+                                          bandwidth_hz=sim.bandwidth_hz, initial_q=initial_q[i],
+                                          eds_path=eds_path,
+                                          traits=drive_traits(s.node_id, self.personalities))
+                       for i, s in enumerate(scales)]
+        self._by_node = {d.node_id: d for d in self.drives}
+        self._sdo_servers = {COB_SDO_REQUEST + d.node_id: d for d in self.drives}
+        self.pending_faults: list[FaultSpec] = []
+        self.applied_faults: list[tuple[int, FaultSpec]] = []    # (tick, spec)
         self._lock = threading.Lock()
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -652,21 +1234,29 @@ class DriveSimulator:
             self.pending_faults.append(spec)
 
     def boot(self) -> None:
-        """Power on: every node sends its boot-up message and enters PRE-OPERATIONAL."""
+        """Power on: every drive in INITIALISATION; after its boot time (0 by default: now) it
+        sends its boot-up message and enters PRE-OPERATIONAL."""
         with self._lock:
             for d in self.drives:
-                d.node.nmt.send_command(NMT_RESET_COMMUNICATION)    # -> boot-up message
-                d.node.nmt.send_command(NMT_ENTER_PRE_OPERATIONAL)
+                d.power_on()
+
+    def defer(self, delay_s: float, action: Callable[[], None]) -> None:
+        """Run ``action`` (under the lock) once ``delay_s`` of wall-clock time has passed."""
+        heapq.heappush(self._deferred, (time.monotonic() + delay_s, next(self._deferred_order), action))
+
+    def _run_deferred(self) -> None:
+        now = time.monotonic()
+        while self._deferred and self._deferred[0][0] <= now:
+            heapq.heappop(self._deferred)[2]()
 
     def routes_changed(self) -> None:
-        self._rpdo_routes = {cob: (d, p) for d in self.drives for cob, p in d.rpdos.items()}
-        self._consumers = {}
-        for d in self.drives:
-            if d.consumer_cob is not None:
-                self._consumers.setdefault(d.consumer_cob, []).append(d)
+        """The drives' COB-IDs changed (PDOs, SYNC, heartbeat consumer): rebuild the dispatch."""
+        self._routes = _Routes.of(self.drives)
 
     def send(self, cob_id: int, data: bytes) -> None:
-        self.network.send_message(cob_id, data)
+        if self.silent:
+            return
+        self.bus.send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False))
         self.frames_sent += 1
 
     # ------------------------------------------------------------------ processing
@@ -674,49 +1264,68 @@ class DriveSimulator:
         """Process one received frame; ``tick`` is the loop tick of a SYNC (stepped mode)."""
         if self.silent or msg.is_error_frame or msg.is_extended_id:
             return
-        cob = msg.arbitration_id
-        if cob == COB_SYNC:
-            self._on_sync(tick)
-        elif cob in self._canopen_ids:
-            self.network.notify(cob, msg.data, msg.timestamp)
-        elif cob in self._consumers:
-            if msg.dlc == 1:            # a heartbeat of any NMT state keeps the consumer alive
-                for d in self._consumers[cob]:
-                    d.on_master_heartbeat(self.now_s)
-        else:
-            route = self._rpdo_routes.get(cob)
+        cob, routes = msg.arbitration_id, self._routes
+        if msg.is_remote_frame:
+            route = routes.rtr.get(cob)
             if route is not None:
-                route[0].on_rpdo(route[1], bytes(msg.data))
+                route[0].on_remote_request(route[1])
+            return
+        data = bytes(msg.data)
+        if cob == COB_NMT:
+            if len(data) == 2:
+                for d in self.drives:
+                    if data[1] in (NMT_ALL_NODES, d.node_id):
+                        d.on_nmt(data[0])
+            return
+        syncing = routes.sync.get(cob)
+        if syncing is not None:
+            self._on_sync(tick, syncing)
+            return
+        server = self._sdo_servers.get(cob)
+        if server is not None:
+            server.on_sdo_request(data)
+            return
+        consumers = routes.consumers.get(cob)
+        if consumers is not None:
+            if len(data) == 1:      # a heartbeat of any NMT state keeps the consumer alive
+                for d in consumers:
+                    d.on_consumed_heartbeat(self.now_s)
+            return
+        route = routes.rpdo.get(cob)
+        if route is not None:
+            route[0].on_rpdo(route[1], data)
 
-    def _on_sync(self, tick: int | None) -> None:
+    def _on_sync(self, tick: int | None, drives: Sequence[SimulatedAxisDrive]) -> None:
         if tick is None:
             tick = self.tick_source() if self.tick_source is not None else self.sync_count
         self.sync_count += 1
         self._last_sync_s = self._last_cycle_s = self.now_s
         if self.pending_faults:
-            due = [f for f in self.pending_faults if tick >= f.at_tick]
-            for spec in due:
-                self.pending_faults.remove(spec)
-                self.applied_faults.append((tick, spec))
-                if spec.kind == "bus_silence":
-                    self.silent = True
-                elif spec.kind in MASTER_BUS_FAULTS:
-                    self.master_bus.apply(spec)
-                elif spec.kind == "foreign_frames":
-                    self.foreign_node, self._foreign_from = spec.value, self.sync_count
-                else:
-                    for d in self.drives:
-                        if spec.applies_to(d.node_id):
-                            d.apply_fault(spec)
+            self._apply_due_faults(tick)
             if self.silent:
                 return
-        for d in self.drives:
+        for d in drives:
             d.on_sync(self.sync_count)
         if self.foreign_node is not None and (self.sync_count - self._foreign_from) % FOREIGN_EVERY_SYNCS == 0:
             n = self.foreign_node     # its TPDO1, an EMCY and an SDO request to it
             self.send(COB_TPDO1 + n, b"\x37\x02\x00\x00\x00\x00")
             self.send(COB_EMCY + n, b"\x10" * 8)
             self.send(COB_SDO_REQUEST + n, b"\x40\x41\x60\x00\x00\x00\x00\x00")
+
+    def _apply_due_faults(self, tick: int) -> None:
+        for spec in [f for f in self.pending_faults if tick >= f.at_tick]:
+            self.pending_faults.remove(spec)
+            self.applied_faults.append((tick, spec))
+            if spec.kind == "bus_silence":
+                self.silent = True
+            elif spec.kind in MASTER_BUS_FAULTS:
+                self.master_bus.apply(spec)
+            elif spec.kind == "foreign_frames":
+                self.foreign_node, self._foreign_from = spec.value, self.sync_count
+            else:
+                for d in self.drives:
+                    if spec.applies_to(d.node_id):
+                        d.apply_fault(spec)
 
     def service(self, tick: int) -> None:
         """Stepped mode: one period passes; process every frame received so far, SYNCs
@@ -727,18 +1336,27 @@ class DriveSimulator:
             recv = self.bus.recv
             while (msg := recv(0)) is not None:
                 self.handle(msg, tick)
+            self._run_deferred()
             self.advance()
 
     def advance(self) -> None:
         """What the drives do on their own clock at ``now_s`` (frames already processed):
-        the heartbeat consumers, and, once the SYNC is lost for SYNC_LOSS_PERIODS, one
-        interpolation cycle per period holding the last target (a quick stop then ramps down)."""
+        heartbeats, consumers, event timers, the SYNC watchdog, and, once the SYNC is lost for
+        SYNC_LOSS_PERIODS, one cycle per period holding the last target."""
+        if self.silent:
+            return
         for d in self.drives:
-            d.supervise(self.now_s)
-        if (self._last_sync_s is None
-                or not self.now_s - self._last_sync_s > (SYNC_LOSS_PERIODS - 0.5) * self.t_s):
+            d.tick(self.now_s)
+        if self._last_cycle_s is None:
+            self._last_cycle_s = self.now_s
+            return
+        if (self._last_sync_s is not None
+                and not self.now_s - self._last_sync_s > (SYNC_LOSS_PERIODS - 0.5) * self.t_s):
             return
         cycles = int((self.now_s - self._last_cycle_s) / self.t_s + 1e-6)
+        if cycles > MAX_FREE_CYCLES:
+            self._last_cycle_s = self.now_s - MAX_FREE_CYCLES * self.t_s
+            cycles = MAX_FREE_CYCLES
         for _ in range(cycles):
             for d in self.drives:
                 d.free_cycle()
@@ -757,6 +1375,7 @@ class DriveSimulator:
                 while msg is not None:
                     self.handle(msg)
                     msg = recv(0)
+                self._run_deferred()
                 if wall_clock:
                     self.advance()
 
@@ -777,6 +1396,8 @@ class DriveSimulator:
         """Real-time mode: process frames in a receive thread until :meth:`stop`."""
         if self._thread is not None:
             return
+        with self._lock:
+            self.now_s = time.monotonic()
         self._stop.clear()
         self._thread = threading.Thread(target=self._serve, args=(self._stop,),
                                         name="drive-simulator", daemon=True)
@@ -790,22 +1411,45 @@ class DriveSimulator:
 
     def serve_forever(self, stop: threading.Event) -> None:
         """Process frames on this thread until ``stop`` is set (``athena-hil sim-drives``)."""
+        with self._lock:
+            self.now_s = time.monotonic()
         self._serve(stop)
 
 
+@dataclass(slots=True)
+class _Routes:
+    """Which drive takes which CAN id (rebuilt whenever a drive's COB-IDs change)."""
+    rpdo: dict[int, tuple[SimulatedAxisDrive, _RpdoChannel]] = field(default_factory=dict)
+    rtr: dict[int, tuple[SimulatedAxisDrive, _TpdoChannel]] = field(default_factory=dict)
+    consumers: dict[int, list[SimulatedAxisDrive]] = field(default_factory=dict)
+    sync: dict[int, list[SimulatedAxisDrive]] = field(default_factory=dict)
+
+    @classmethod
+    def of(cls, drives: Sequence[SimulatedAxisDrive]) -> "_Routes":
+        routes = cls()
+        for d in drives:
+            routes.rpdo.update((cob, (d, ch)) for cob, ch in d.rpdos.items())
+            routes.rtr.update((ch.pdo.cob_id, (d, ch)) for ch in d.tpdos)
+            if d.consumer_cob is not None:
+                routes.consumers.setdefault(d.consumer_cob, []).append(d)
+            routes.sync.setdefault(d.sync_cob, []).append(d)
+        return routes
+
+
 def run_simulator(cfg, *, interface: str, channel: str, bitrate: int | None = None,
-                  faults: Iterable[FaultSpec] = (), initial_q: Sequence[float] | None = None,
-                  duration_s: float | None = None, stop: threading.Event | None = None) -> DriveSimulator:
+                  faults: Iterable[FaultSpec] = (), personalities: Iterable[PersonalitySpec] = (),
+                  initial_q: Sequence[float] | None = None, duration_s: float | None = None,
+                  stop: threading.Event | None = None) -> DriveSimulator:
     """The simulated drives as a stand-alone node set on any python-can bus (``athena-hil
     sim-drives``): boot, then serve until ``stop`` is set or ``duration_s`` has passed.
     Fault ticks count SYNCs from the first SYNC seen.  Raises OSError/can.CanError if the
-    bus cannot be opened."""
+    bus cannot be opened, FaultSpecError for a fault or personality it cannot apply."""
     kwargs = {"interface": interface, "channel": channel}
     if bitrate is not None and interface != "virtual":
         kwargs["bitrate"] = bitrate
     bus = can.Bus(**kwargs)
     try:
-        sim = DriveSimulator(cfg, bus, faults=faults, initial_q=initial_q)
+        sim = DriveSimulator(cfg, bus, faults=faults, personalities=personalities, initial_q=initial_q)
         sim.boot()
         stop = stop or threading.Event()
         timer = threading.Timer(duration_s, stop.set) if duration_s is not None else None

@@ -108,19 +108,22 @@ def test_can_log_shows_the_whole_sequence(system, tmp_path):
         for cw in (0x06, 0x07, 0x0F):
             pos = index_of(lambda c, d, node=node, cw=cw: c == 0x200 + node
                            and struct.unpack_from("<H", d)[0] == cw, pos)
-    # The 20 cycles of write() (the last SYNC is close()'s disable): before each SYNC
-    # exactly one RPDO1 per drive, whose target is the setpoint of that tick in counts.
+    # The 20 cycles of write(), then close()'s disable: before each SYNC exactly one RPDO1 per
+    # drive, whose target is the setpoint of that tick in counts.
     syncs = [i for i, (c, _) in enumerate(frames) if c == 0x080]
-    cycles = syncs[-22:]
-    controlwords = [0x0F] * 20 + [0x06]
-    for prev, this, q, cw_expected in zip(cycles[:-1], cycles[1:], sent + [sent[-1]], controlwords,
-                                          strict=True):
-        rpdos = [frames[i] for i in range(prev + 1, this) if 0x200 < frames[i][0] < 0x280]
-        assert sorted(c for c, _ in rpdos) == [0x200 + n for n in NODES]
-        for c, d in rpdos:
-            i = NODES.index(c - 0x200)
-            cw, target = struct.unpack("<Hi", d)
-            assert cw == cw_expected and target == round(q[i] * CPU[i])
+
+    def cycle_rpdos(k):
+        """(node, controlword, target) of the RPDO1s between SYNC k - 1 and SYNC k."""
+        window = frames[syncs[k - 1] + 1:syncs[k]]
+        return sorted((c - 0x200, *struct.unpack("<Hi", d)) for c, d in window if 0x200 < c < 0x280)
+
+    def expected(q, cw):
+        return [(n, cw, round(q[i] * CPU[i])) for i, n in enumerate(NODES)]
+
+    first = next(k for k in range(1, len(syncs)) if cycle_rpdos(k) == expected(sent[0], 0x0F))
+    for j, q in enumerate(sent):
+        assert cycle_rpdos(first + j) == expected(q, 0x0F)
+    assert cycle_rpdos(first + len(sent)) == expected(sent[-1], 0x06)    # shutdown, holding
 
 
 # --------------------------------------------------------------------------- cyclic
@@ -265,31 +268,39 @@ def test_enable_refuses_a_faulted_drive_unless_asked_to_reset(system):
 
 
 # --------------------------------------------------------------------------- stop
+def _statuswords_read_back(handle):
+    """The statusword of every drive, read by SDO over an independent client: what the drives
+    are in, whatever the master saw last."""
+    with handle.sdo_client() as client:
+        return [client(n).sdo[0x6041].raw for n in NODES]
+
+
 def test_quick_stop_then_disable(system):
-    drives, _ = system()
+    drives, handle = system()
     run(drives, 30)
     drives.quick_stop()
-    fb = drives.feedback()
-    assert all(power_state(f.statusword) is PowerState.QUICK_STOP_ACTIVE for f in fb)
-    # The loop keeps writing (a moving target): the drives ignore it and come to rest.
+    # The loop keeps writing (a moving target): the drives ignore it and come to rest.  A
+    # synchronous TPDO is sampled at its SYNC, so the quick stop shows from the next one on.
     positions = []
     for k in range(31, 61):
         drives.write(k, ramp(k))
-        positions.append([f.position for f in drives.feedback()])
+        fb = drives.feedback()
+        assert all(power_state(f.statusword) is PowerState.QUICK_STOP_ACTIVE for f in fb), k
+        positions.append([f.position for f in fb])
     assert positions[-1] == positions[-2]
     assert positions[-1][0] < ramp(60)[0] - 1.0
     assert all(f.statusword & 0x20 == 0 for f in drives.feedback())   # bit 5: quick stop active
     drives.disable()      # after a quick stop: disable voltage (0x00)
-    assert all(power_state(f.statusword) is PowerState.SWITCH_ON_DISABLED for f in drives.feedback())
     assert drives.poll_events(61) == []
+    assert [power_state(sw) for sw in _statuswords_read_back(handle)] == [PowerState.SWITCH_ON_DISABLED] * 4
 
 
 def test_disable_from_operation_enabled(system):
-    drives, _ = system()
+    drives, handle = system()
     run(drives, 10)
     drives.disable()      # shutdown (0x06)
-    assert all(power_state(f.statusword) is PowerState.READY_TO_SWITCH_ON for f in drives.feedback())
     assert drives.poll_events(11) == []
+    assert [power_state(sw) for sw in _statuswords_read_back(handle)] == [PowerState.READY_TO_SWITCH_ON] * 4
 
 
 # --------------------------------------------------------------------------- foreign frames
@@ -330,7 +341,9 @@ def test_velocity_feedforward_and_feedback_pdos(system, tmp_path):
         fb = drives.feedback()
         assert drives.poll_events(k) == []
         if k > 10:      # after the start from rest (a velocity step, acceleration-limited)
-            worst = max(worst, abs(fb[0].position - ramp(k - 1)[0]))
+            # The feedback of SYNC k - 1 is sampled at that SYNC: it shows the target of SYNC
+            # k - 2, the one the drive has moved to since (the standard's one SYNC of latency).
+            worst = max(worst, abs(fb[0].position - ramp(k - 2)[0]))
         drives.write(k, ramp(k), v)
     assert [f.velocity for f in drives.feedback()] == pytest.approx(v, rel=1e-3)
     # With the feed-forward the steady lag of the ramp (v / (2 pi 30 Hz) = 0.11 mm without) vanishes.
@@ -347,6 +360,12 @@ def test_simulated_drive_refuses_what_it_cannot_do(system):
         node = client(1)
         with pytest.raises(canopen.SdoAbortedError) as mode:
             node.sdo[0x6060].raw = 1                       # profile position: not offered
-        with pytest.raises(canopen.SdoAbortedError) as mapping:
-            node.sdo[0x1A00][1].raw = 0x60770010           # torque: not mappable here
-    assert mode.value.code == 0x06090030 and mapping.value.code == 0x06040041
+        # A mapping entry by the CiA 301 procedure: TPDO1 invalid, its count 0, then the entry.
+        node.sdo[0x1800][1].raw = 0x80000181
+        node.sdo[0x1A00][0].raw = 0
+        with pytest.raises(canopen.SdoAbortedError) as missing:
+            node.sdo[0x1A00][1].raw = 0x60770010           # torque actual: no such object here
+        with pytest.raises(canopen.SdoAbortedError) as not_mappable:
+            node.sdo[0x1A00][1].raw = 0x60650020           # following error window: PDOMapping=0
+    assert mode.value.code == 0x06090030
+    assert missing.value.code == 0x06020000 and not_mappable.value.code == 0x06040041
