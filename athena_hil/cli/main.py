@@ -322,6 +322,10 @@ def _add_sim_drives(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rate-hz", type=_finite_float, help="setpoint rate for fault times (default: config)")
     p.add_argument("--fault", action="append", default=[], metavar="KIND@TIME[:NODE][=PARAM]",
                    help="inject a fault; TIME counts from the first SYNC (repeatable)")
+    p.add_argument("--personality", action="append", default=[], metavar="NAME[:NODE][=PARAM]",
+                   help="make the drives (or NODE) behave as some real drives do; repeatable, "
+                        "combinable per node; without one they are strict CiA 301/402 drives. "
+                        f"NAME: {', '.join(_personality_names())} (docs/drives.md)")
     p.add_argument("--initial-q", nargs=4, type=_finite_float,
                    metavar=("Q1_MM", "Q2_MM", "Q3_RAD", "Q4_RAD"),
                    help="where the drives stand at start (default: middle of the joint limits)")
@@ -329,10 +333,16 @@ def _add_sim_drives(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_cmd_sim_drives)
 
 
+def _personality_names() -> list[str]:
+    from athena_hil.drivers.faults import PERSONALITIES
+
+    return list(PERSONALITIES)
+
+
 def _cmd_sim_drives(args: argparse.Namespace) -> int:
     import can
 
-    from athena_hil.drivers.faults import parse_fault
+    from athena_hil.drivers.faults import drive_traits, parse_fault, parse_personality
     from athena_hil.drivers.simulator import run_simulator
 
     cfg = config_mod.load_config(args.config)
@@ -343,6 +353,12 @@ def _cmd_sim_drives(args: argparse.Namespace) -> int:
         faults = [parse_fault(text, cfg.timing.setpoint_period_s, nodes) for text in args.fault]
     except ValueError as exc:
         raise UserError(f"--fault: {exc}") from None
+    try:
+        personalities = [parse_personality(text, nodes) for text in args.personality]
+        for node in nodes:
+            drive_traits(node, personalities)       # each personality once per drive
+    except ValueError as exc:
+        raise UserError(f"--personality: {exc}") from None
     _check_sim_drives_arguments(args, cfg)
     interface = args.interface or cfg.bus.interface
     channel = args.channel or cfg.bus.channel
@@ -353,7 +369,8 @@ def _cmd_sim_drives(args: argparse.Namespace) -> int:
         try:
             sim = run_simulator(cfg, interface=interface, channel=channel,
                                 bitrate=args.bitrate or cfg.bus.bitrate, faults=faults,
-                                initial_q=args.initial_q, duration_s=args.duration_s, stop=stop)
+                                personalities=personalities, initial_q=args.initial_q,
+                                duration_s=args.duration_s, stop=stop)
         except KeyboardInterrupt:
             return 0
         except (can.CanError, OSError, ValueError, ImportError) as exc:
