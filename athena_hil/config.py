@@ -311,6 +311,7 @@ class WatchdogConfig:
     max_consecutive_overruns: int
     limit_clearance_mm: float   # rest this far inside workspace/joint limits (tip distance)
     slowdown_time_s: float      # approach speed toward a boundary <= distance / this
+    tip_deviation_mm: float = 0.15   # the drives' measured tip may lag the commanded one by this
 
 
 class RealtimeMode(str, enum.Enum):
@@ -683,7 +684,9 @@ def parse_config(data: Any, source: str = "<config>") -> RobotConfig:
                               w.number("input_timeout_s", positive=True),
                               w.integer("max_consecutive_overruns", minimum=1),
                               w.number("limit_clearance_mm", non_negative=True),
-                              w.number("slowdown_time_s", positive=True))
+                              w.number("slowdown_time_s", positive=True),
+                              w.number("tip_deviation_mm", positive=True,
+                                       default=WatchdogConfig.tip_deviation_mm))
     if not watchdog.det_stop < watchdog.det_warn:
         raise w.error("det_stop", watchdog.det_stop, f"less than watchdog.det_warn ({watchdog.det_warn})")
     w.finish()

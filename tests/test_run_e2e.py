@@ -50,11 +50,18 @@ def _decode(path: Path):
 
 def test_bare_run_reproduces_table1_end_to_end(paper_run):
     s = summary(paper_run)
-    start, end = s["start_tip_mm"], s["final_tip_mm"]
+    start, end = s["start_tip_mm"], s["final_commanded_tip_mm"]
     # The seed's displacements: +3 mm in x, +2 mm in y (Table 1), z as the tool computes.
     assert end[0] - start[0] == pytest.approx(3.0, abs=1e-6)
     assert end[1] - start[1] == pytest.approx(2.0, abs=1e-6)
     assert end[2] - start[2] == pytest.approx(4.502607, abs=1e-5)
+    # The drives end there up to their count resolution (FK of their last feedback), and the
+    # measured joints are the commanded ones in counts.
+    measured = s["final_tip_mm"]
+    assert max(abs(a - b) for a, b in zip(measured, end, strict=True)) < 5e-3
+    scales = axis_scales(CFG)
+    assert [sc.to_counts(q) for sc, q in zip(scales, s["final_q"], strict=True)] == \
+        [sc.to_counts(q) for sc, q in zip(scales, s["final_commanded_q"], strict=True)]
     # The start is X0 up to the count resolution of the simulated drives (1 um on q1/q2,
     # 1e-5 rad on q3: a few um at the tip), measured and run through FK for a bumpless start.
     assert max(abs(a - b) for a, b in zip(start, CFG.initial_tip_mm, strict=True)) < 5e-3
@@ -204,7 +211,7 @@ def test_singularity_approach_stops_before_det_stop(tmp_path):
     ("emcy@1.0:2", "drive_emcy", T_S),   # seen with the answer to the next SYNC
     ("heartbeat_stop@1.0:3", "drive_heartbeat_lost", 1.5 * CFG.drives.heartbeat_producer_s + 0.1),
     ("tpdo_stop@1.0:1", "drive_feedback_stale", 4 * T_S),
-    ("following_error@1.3:2", "drive_following_error", None),  # bound: see below
+    ("following_error@1.3:2", "drive_not_following", None),  # bound: see below
     ("bus_silence@1.0", "drive_feedback_stale", 4 * T_S),
 ])
 def test_each_drive_fault_stops_within_its_bound(tmp_path, fault, kind, bound_s):
@@ -224,13 +231,12 @@ def test_each_drive_fault_stops_within_its_bound(tmp_path, fault, kind, bound_s)
     assert node is None or s["first_fault"]["node_id"] == node
     traj = rows(out / "trajectory.csv")
     if bound_s is None:
-        # A stalled motor: detected within 2 ticks of the target leaving the 0x6065 window
-        # around where it stalled.
-        k_at = round(at_s / T_S)
-        q2 = column(traj, "q2_mm")
-        window = CFG.drives.following_error_window[1]
-        k_out = next(k for k in range(k_at, len(q2)) if abs(q2[k] - q2[k_at]) > window)
-        bound_s = (k_out + 2 - k_at) * T_S
+        # A stalled motor: its measured tip leaves the commanded one within a few ticks,
+        # while its joint error is still well inside the 0x6065 window (the drive's own check).
+        bound_s = 5 * T_S
+        seen, sent_before = traj[ev["tick"]], traj[ev["tick"] - 1]   # rows are ticks
+        lag = abs(float(seen["mq2_mm"]) - float(sent_before["q2_mm"]))
+        assert 0.0 < lag < CFG.drives.following_error_window[1] / 2
     assert at_s - 1e-9 <= ev["time_s"] <= at_s + bound_s + 1e-9
     # The stop latched on the first event of that tick (an EMCY comes with its fault).
     same_tick = [e["kind"] for e in s["watchdog_events"] if e["tick"] == ev["tick"]]

@@ -3,6 +3,7 @@
 One cycle at tick k::
 
     2 command mapping       CommandMapper.map            (on the ticks with a new input sample)
+      measured tip          Watchdog.observe_feedback    (the drives' feedback against the command)
     3 watchdog scaling      Watchdog.scale_targets       (drive events, input faults, stop requests)
     4 smoothing             Smoother.set_targets + step
     5 inverse kinematics    Kinematics.joint_state       (Q, Qdot = -A Xdot, Qddot)
@@ -10,9 +11,11 @@ One cycle at tick k::
 
 :class:`Cycle` owns the stages' state (the command in force between input samples,
 the smoother, the watchdog) and nothing else: it reads no clock, does no I/O and
-never talks to CAN.  The input sample (stage 1) and the drive events come in
-through a :class:`CycleInput`; the setpoint for the drives (stage 7) goes out in
-the :class:`CycleResult`.  The shell (:mod:`athena_hil.shell.loop`) sends it and
+never talks to CAN.  The input sample (stage 1), the drive events and the drives'
+feedback come in through a :class:`CycleInput`; the setpoint for the drives (stage 7)
+and the measured pose go out in the :class:`CycleResult`.  While one drive does not
+follow, the setpoint is the watchdog's stop of the others on the commanded path
+(:meth:`Watchdog.compensation_setpoint`), not the smoother's.  The shell (:mod:`athena_hil.shell.loop`) sends it and
 records the result; :func:`tools/paper_figures.py`, the benchmark and the
 watchdog tests step the same object.
 """
@@ -25,8 +28,9 @@ from athena_hil.config import RobotConfig
 from athena_hil.core.command import CommandMapper, MappedCommand
 from athena_hil.core.kinematics import JointState, Kinematics, NonFiniteInputError, UnreachableError
 from athena_hil.core.smoothing import Smoother, SmootherOutput
-from athena_hil.core.watchdog import JointDecision, TargetDecision, Watchdog, WatchdogState
-from athena_hil.drivers.base import DriveEvent
+from athena_hil.core.watchdog import (HeldSetpoint, JointDecision, MeasuredPose, TargetDecision, Watchdog,
+                                      WatchdogState)
+from athena_hil.drivers.base import AxisFeedback, DriveEvent
 
 #: A stage probe: called with a stage's name right after that stage ran (the benchmark
 #: times the stages with it; None in operation).
@@ -44,6 +48,7 @@ class CycleInput(NamedTuple):
     drive_events: Sequence[DriveEvent] = ()      # what the drives reported since the last tick
     overruns_in_a_row: int = 0                   # the scheduler's count of consecutive overruns
     stop_request: str | None = None              # operator, end of the scenario, recorder failure
+    feedback: Sequence[AxisFeedback] = ()        # the drives' latest feedback (empty: none read)
 
 
 class Setpoint(NamedTuple):
@@ -76,6 +81,7 @@ class CycleResult(NamedTuple):
     joint_state: JointState | None      # stage 5: None where the IKM failed
     joints: JointDecision               # stage 6: send or hold, the watchdog's state
     setpoint: Setpoint | None
+    measured: MeasuredPose | None = None    # the drives' latest measured joints and tip
 
     @property
     def state(self) -> WatchdogState:
@@ -106,6 +112,7 @@ class Cycle:
                                  q4_channel=cfg.command.twist_enabled)
         self.watchdog = watchdog if watchdog is not None else Watchdog(cfg, kinematics)
         self.command: MappedCommand = self.mapper.map(NEUTRAL_DEFLECTION)
+        self._hold_start(start_tip_mm, start_q4_rad)
         # The IKM of the last smoother output.  At rest the smoother returns the same output
         # object tick after tick, and its IKM is reused instead of computed again (one IK +
         # A + Adot saved per resting tick).
@@ -121,6 +128,7 @@ class Cycle:
             wd.input_hygiene(k, self.command)
         if inp.stop_request is not None:
             wd.request_stop(k, inp.stop_request)
+        measured = wd.observe_feedback(k, inp.feedback) if inp.feedback else wd.measured.latest
         if probe is not None:
             probe("command")
         decision = wd.scale_targets(
@@ -140,12 +148,37 @@ class Cycle:
         check = wd.check_joints(k, out, ikm.joint_state, ikm.error)
         if probe is not None:
             probe("watchdog")
-        setpoint = None
-        if check.send:
-            js = ikm.joint_state
-            setpoint = Setpoint(js.q1_mm, js.q2_mm, js.q3_rad, out.q4_rad,
-                                js.dq1_mm_s, js.dq2_mm_s, js.dq3_rad_s, out.dq4_rad_s)
-        return CycleResult(k, sampled, self.command, decision, out, ikm.joint_state, check, setpoint)
+        setpoint = self._setpoint(k, out, ikm, check)
+        return CycleResult(k, sampled, self.command, decision, out, ikm.joint_state, check, setpoint,
+                           measured)
+
+    def _setpoint(self, k: int, out: SmootherOutput, ikm: "_Ikm", check: JointDecision) -> Setpoint | None:
+        """Stage 6's setpoint (None: held), noted with the watchdog as the drives' reference."""
+        wd = self.watchdog
+        if wd.measured.compensation is not None:
+            held = wd.compensation_setpoint(k)
+            if held is None:
+                return None
+            wd.hold_setpoint(held)
+            return Setpoint(*held.q, 0.0, 0.0, 0.0, 0.0)
+        if not check.send:
+            return None
+        js = ikm.joint_state
+        wd.hold_setpoint(HeldSetpoint(k, (js.q1_mm, js.q2_mm, js.q3_rad, out.q4_rad),
+                                      (out.x_mm, out.y_mm, out.z_mm)))
+        return Setpoint(js.q1_mm, js.q2_mm, js.q3_rad, out.q4_rad,
+                        js.dq1_mm_s, js.dq2_mm_s, js.dq3_rad_s, out.dq4_rad_s)
+
+    def _hold_start(self, tip_mm: Sequence[float], q4_rad: float) -> None:
+        """The drives hold the start pose before the first tick (the measured tip's first
+        reference); a start tip out of reach has none (the start is refused elsewhere)."""
+        x, y, z = (float(c) for c in tip_mm)
+        try:
+            ps = self.kin.point_state(x, y, z)
+        except (UnreachableError, ValueError):
+            return
+        self.watchdog.hold_setpoint(HeldSetpoint(-1, (ps.q1_mm, ps.q2_mm, ps.q3_rad, float(q4_rad)),
+                                                 (x, y, z)))
 
     def _ikm(self, out: SmootherOutput) -> _Ikm:
         last = self._last_ikm

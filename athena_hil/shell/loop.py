@@ -64,8 +64,12 @@ class RunResult:
     skipped_deadlines: int = 0
     stop_reason: str = ""
     stop_event: WatchdogEvent | None = None    # the watchdog event that latched the stop
-    final_tip_mm: tuple[float, float, float] = (math.nan,) * 3
-    final_q: tuple[float, ...] = ()
+    final_tip_mm: tuple[float, float, float] = (math.nan,) * 3    # the smoother's last tip
+    final_q: tuple[float, ...] = ()                                # the setpoint the drives hold
+    final_commanded_tip_mm: tuple[float, float, float] = (math.nan,) * 3   # that setpoint's tip
+    final_measured_q: tuple[float, ...] = ()                       # the drives' last feedback
+    final_measured_tip_mm: tuple[float, float, float] | None = None   # its tip (None: no feedback)
+    drive_setpoints_sent: int = 0      # the drives' own count of cycles whose frames all went out
     max_abs_accel_mm_s2: tuple[float, float, float] = (0.0, 0.0, 0.0)
     setpoints_sent: int = 0
     setpoints_held: int = 0
@@ -158,11 +162,12 @@ class ControlLoop:
         if self.recorder.error is not None:
             reason = f"recorder failed: {self.recorder.error}"
         drive_events = self.drives.poll_events(k)
+        feedback = self.drives.feedback()
         if self.probe is not None:
             self.probe("poll")
         s = self._sample
         return CycleInput(k, s.deflection if sampled else None, s.fault, s.stale, drive_events,
-                          self.scheduler.overruns_in_a_row, reason)
+                          self.scheduler.overruns_in_a_row, reason, feedback)
 
     def _send(self, k: int, result: CycleResult) -> bool:
         """Stage 7: the setpoint then SYNC, or the quick stop.  True when a new setpoint went
@@ -201,6 +206,12 @@ class ControlLoop:
         self.state_name = state.name
         self.scale = result.targets.scale
         self._track(result.output)
+        self._track_measured(result)
+        # A setpoint went out only if the drives' writer says its frames did (a refused frame
+        # costs the cycle its SYNC, and nothing is raised).
+        went = self.drives.counters["setpoints_sent"]
+        sent = sent and went > self.result.drive_setpoints_sent
+        self.result.drive_setpoints_sent = went
         s = self._sample
         rec = self.recorder.queue
         rec(TRAJECTORY_STREAM, tuple(TrajectoryRow.of(result, time_s=k * t_s, state=state, q_held=self.last_q,
@@ -223,6 +234,17 @@ class ControlLoop:
             self.result.stop_tick = k
         if self.status is not None:
             self.status(k, self)
+
+    def _track_measured(self, result: CycleResult) -> None:
+        """The end of the run as the drives see it: the setpoint they hold and their feedback."""
+        r = self.result
+        held = self.watchdog.measured.history.last
+        if held is not None:
+            r.final_commanded_tip_mm = held.tip_mm
+        m = result.measured
+        if m is not None:
+            r.final_measured_q = m.q
+            r.final_measured_tip_mm = m.tip_mm
 
     def _run_ends(self, k: int, result: CycleResult) -> bool:
         """The end-of-run rules: the quick stop held long enough, or at rest after a controlled stop."""

@@ -2,7 +2,8 @@
 
 ``trajectory.csv`` begins with the columns that the design contract fixes, in its
 order (tip, joints, det(A), scale, state); the columns that replay and the
-reliability tools need follow.  A column cannot drift from its value: the header
+reliability tools need follow, then what the drives reported: their measured joints
+and the tip of those (NaN until the first feedback), beside the commanded ones.  A column cannot drift from its value: the header
 is the record's field list, and each row is built by keyword.
 """
 
@@ -12,7 +13,7 @@ import math
 from typing import NamedTuple
 
 from athena_hil.core.cycle import CycleResult
-from athena_hil.core.watchdog import WatchdogEvent, WatchdogState
+from athena_hil.core.watchdog import MeasuredPose, WatchdogEvent, WatchdogState
 from athena_hil.shell.recorder import StreamSpec
 
 _NAN = math.nan
@@ -20,7 +21,9 @@ _NAN = math.nan
 
 class TrajectoryRow(NamedTuple):
     """One cycle of ``trajectory.csv``: the smoothed tip, the joint setpoint the drives hold,
-    its IKM velocities and accelerations, and what the watchdog decided."""
+    its IKM velocities and accelerations, what the watchdog decided, and the drives' latest
+    feedback (``mq*``, the SYNC it answered ``feedback_tick``) with its tip (``m*_mm``) and
+    that tip's distance from the commanded tip the drives were following."""
     time_s: float
     x_mm: float
     y_mm: float
@@ -57,6 +60,15 @@ class TrajectoryRow(NamedTuple):
     target_vx_mm_s: float
     target_vy_mm_s: float
     target_vz_mm_s: float
+    mq1_mm: float              # measured joints: the latest feedback the loop read this cycle
+    mq2_mm: float
+    mq3_rad: float
+    mq4_rad: float
+    mx_mm: float               # the tip of the measured q1..q3 (NaN: none)
+    my_mm: float
+    mz_mm: float
+    tip_deviation_mm: float    # |measured tip - commanded tip of SYNC feedback_tick - latency|
+    feedback_tick: int         # the SYNC the measured joints answered (-1: no feedback yet)
 
     @classmethod
     def of(cls, result: CycleResult, *, time_s: float, state: WatchdogState,
@@ -64,7 +76,7 @@ class TrajectoryRow(NamedTuple):
         """The row of one cycle: ``state`` the watchdog's state at its end, ``q_held`` the
         setpoint the drives hold after it (the one sent, or the last one when nothing was
         sent), ``deflection`` the input sample in force."""
-        out, js, tg = result.output, result.joint_state, result.targets.targets
+        out, js, tg, m = result.output, result.joint_state, result.targets.targets, result.measured
         if js is None:
             dq1 = dq2 = dq3 = ddq1 = ddq2 = ddq3 = det = det_n = _NAN
         else:
@@ -82,7 +94,21 @@ class TrajectoryRow(NamedTuple):
             dq4_rad_s=out.dq4_rad_s, ddq4_rad_s2=out.ddq4_rad_s2, det_A_normalised=det_n,
             sent=int(sent), input_sampled=int(result.sampled),
             in_x=deflection[0], in_y=deflection[1], in_z=deflection[2], in_twist=deflection[3],
-            target_vx_mm_s=tg[0][0], target_vy_mm_s=tg[1][0], target_vz_mm_s=tg[2][0])
+            target_vx_mm_s=tg[0][0], target_vy_mm_s=tg[1][0], target_vz_mm_s=tg[2][0],
+            **_measured_columns(m))
+
+
+def _measured_columns(m: MeasuredPose | None) -> dict:
+    if m is None:
+        return _NO_FEEDBACK
+    mx, my, mz = m.tip_mm if m.tip_mm is not None else _NAN3
+    return dict(mq1_mm=m.q[0], mq2_mm=m.q[1], mq3_rad=m.q[2], mq4_rad=m.q[3], mx_mm=mx, my_mm=my,
+                mz_mm=mz, tip_deviation_mm=m.deviation_mm, feedback_tick=m.feedback_tick)
+
+
+_NAN3 = (_NAN, _NAN, _NAN)
+_NO_FEEDBACK = dict(mq1_mm=_NAN, mq2_mm=_NAN, mq3_rad=_NAN, mq4_rad=_NAN, mx_mm=_NAN, my_mm=_NAN,
+                    mz_mm=_NAN, tip_deviation_mm=_NAN, feedback_tick=-1)
 
 
 class TimingRow(NamedTuple):

@@ -599,8 +599,12 @@ def _result_facts(ended: EndedRun, started: StartedRun) -> dict:
     r, t_s = ended.result, ended.loop.cfg.timing.setpoint_period_s
     can_log = started.can_log
     return {
-        "final_tip_mm": list(r.final_tip_mm),
-        "final_q": list(r.final_q),
+        # Where the drives are (the tip of their last feedback; None without feedback), and
+        # the setpoint they were told to hold with its tip.
+        "final_tip_mm": None if r.final_measured_tip_mm is None else list(r.final_measured_tip_mm),
+        "final_q": list(r.final_measured_q),
+        "final_commanded_tip_mm": list(r.final_commanded_tip_mm),
+        "final_commanded_q": list(r.final_q),
         "cycles": r.cycles,
         "overruns": r.overruns,
         "skipped_deadlines": r.skipped_deadlines,
@@ -634,10 +638,13 @@ def write_summary(out: Path, summary: dict) -> None:
 
 
 def _print_summary(out: Path, s: dict, outcome: outcome_mod.Outcome) -> None:
-    tip = ", ".join(f"{c:.3f}" for c in s["final_tip_mm"])
+    def fmt(tip) -> str:
+        return "no feedback" if tip is None else "[" + ", ".join(f"{c:.3f}" for c in tip) + "] mm"
+
     print(f"run: {s['mode']}, input {s['input']}, {s['cycles']} cycles at {s['rate_hz']:g} Hz, "
           f"{s['overruns']} overruns")
-    print(f"final tip: [{tip}] mm; max |a| = {s['max_abs_accel_mm_s2']:.3f} mm/s^2")
+    print(f"final tip: {fmt(s['final_tip_mm'])} measured, {fmt(s['final_commanded_tip_mm'])} "
+          f"commanded; max |a| = {s['max_abs_accel_mm_s2']:.3f} mm/s^2")
     still = s["standstill_time_s"]
     print(f"stop: {s['stop_reason']}; "
           + (f"at standstill at {still:.3f} s" if still is not None else "no controlled standstill")

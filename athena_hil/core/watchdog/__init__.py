@@ -14,7 +14,9 @@ The parts, each owning its state (docs/watchdog.md):
 - :mod:`.boundaries`: margins, gradients, inward normals and tip distances of every limit;
 - :mod:`.shaping`: joint-speed and comfort scaling of the targets, x, y, z and q4;
 - :mod:`.stop_predictor`: the guarantee that the stop after one tick at the targets
-  ends inside, by the smoother's own code on scratch copies of its axes.
+  ends inside, by the smoother's own code on scratch copies of its axes;
+- :mod:`.measured`: the tip of the drives' measured joints against the commanded tip,
+  and the stop of the other drives on the commanded path when one does not follow.
 """
 
 from __future__ import annotations
@@ -29,6 +31,8 @@ from athena_hil.core.command import MappedCommand
 from athena_hil.core.kinematics import JointState, Kinematics, UnreachableError
 from athena_hil.core.smoothing import Smoother
 from athena_hil.core.watchdog.boundaries import DET_CLEARANCE_FRACTION, GRADIENT_REFRESH_MM, Boundaries
+from athena_hil.core.watchdog.measured import (COMPENSATION_LOST, HeldSetpoint, MeasuredPose, MeasuredTip,
+                                               MeasuredVerdict, SingleDriveGuard)
 from athena_hil.core.watchdog.shaping import CREEP_FRACTION, JOINT_SPEED_FRACTION, Limit, Shaper
 from athena_hil.core.watchdog.stop_predictor import StopPredictor, stop_reach
 from athena_hil.core.watchdog.supervision import (
@@ -41,11 +45,11 @@ from athena_hil.core.watchdog.supervision import (
     drive_reaction,
     non_finite_fields,
 )
-from athena_hil.drivers.base import DriveEvent
+from athena_hil.drivers.base import AxisFeedback, DriveEvent
 
 __all__ = ["Watchdog", "WatchdogState", "StopKind", "WatchdogEvent", "TargetDecision", "JointDecision",
            "DRIVE_REACTIONS", "drive_reaction", "GRADIENT_REFRESH_MM", "CREEP_FRACTION",
-           "JOINT_SPEED_FRACTION", "DET_CLEARANCE_FRACTION"]
+           "JOINT_SPEED_FRACTION", "DET_CLEARANCE_FRACTION", "HeldSetpoint", "MeasuredPose"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -131,6 +135,10 @@ class Watchdog:
         self._amax = joints.max_acceleration
         self._tip_ikm = TipJointState()
         self._command_targets: CommandTargets | None = None
+        self._workspace_m = [0.0] * len(self._bounds.names)
+        self.measured = MeasuredTip(cfg, kinematics, self._workspace_margin)
+        self._guard = SingleDriveGuard(cfg, self.measured.solver, self._bounds.workspace_into,
+                                       self._bounds.names[:self._bounds.box_end])
 
     # ------------------------------------------------------------------ the supervision's state
     @property
@@ -190,7 +198,8 @@ class Watchdog:
         self._latch_stop_reasons(tick, smoother, input_fault, drive_events, overruns_in_a_row)
         c, a_cmd = self._command(tick, commanded)
         if sup.state is WatchdogState.STOPPING:
-            sup.follow_stop(tick, smoother.at_rest)
+            # While the other drives are stopped on the commanded path, the stop goes on.
+            sup.follow_stop(tick, smoother.at_rest and self.measured.compensation is None)
         shaper = self._shaper
         if sup.state in LATCHED:
             return self._decision(shaper.zero_targets(), 0.0)
@@ -273,7 +282,17 @@ class Watchdog:
             self._sup.latch(tick, StopKind.QUICK, "unreachable", str(exc))
             T[0] = T[1] = T[2] = 0.0
             return None
-        return self._shaper.cartesian(smoother, T, a_cmd, js)
+        limit = self._shaper.cartesian(smoother, T, a_cmd, js)
+        # The speed at which a drive that stops following is caught in time, on the shaped
+        # targets (the motion they make); scaled ones are shaped and verified once more.
+        guarded = self._guard.limit((axes[0].p, axes[1].p, axes[2].p), T)
+        if guarded is None:
+            return limit
+        limit = self._shaper.cartesian(smoother, T, a_cmd, js) or limit
+        if limit is None:
+            scale, what = guarded
+            limit = Limit("single_drive", f"{what}: command scaled by {scale:.3f}")
+        return limit
 
     def _joint_state_at(self, x: float, y: float, z: float) -> JointState:
         """The IKM of tip (x, y, z) (positions and det(A); the rates are not used)."""
@@ -354,6 +373,52 @@ class Watchdog:
         elif abs(det_n) < bounds.det_stop:
             self._sup.latch(tick, StopKind.CONTROLLED, "singularity",
                             f"normalised |det A| = {abs(det_n):.6g} < det_stop {bounds.det_stop:g}")
+
+    # ------------------------------------------------------------------ the measured tip
+    def hold_setpoint(self, setpoint: HeldSetpoint) -> None:
+        """The drives hold ``setpoint`` from its tick on (the reference of later feedback)."""
+        self.measured.hold(setpoint)
+
+    def observe_feedback(self, tick: int, feedback: Sequence[AxisFeedback]) -> MeasuredPose | None:
+        """The drives' feedback as the loop read it at ``tick``: its measured tip is checked
+        against the commanded one (docs/watchdog.md); returns the latest measured pose."""
+        verdict = self.measured.observe(tick, feedback)
+        # Once quick-stopped the drives brake on their own: the pose is only recorded.
+        if verdict is not None and self._sup.state is not WatchdogState.QUICK_STOP:
+            self._measured_stop(tick, verdict)
+        return self.measured.latest
+
+    def _measured_stop(self, tick: int, verdict: MeasuredVerdict) -> None:
+        """A drive that does not follow: the others stop on the commanded path (a controlled
+        stop of the smoother meanwhile), or all quick-stop."""
+        sup = self._sup
+        if verdict.compensate and sup.state is not WatchdogState.QUICK_STOP:
+            sup.latch(tick, StopKind.CONTROLLED, verdict.kind, verdict.detail, verdict.node_id)
+            return
+        self.measured.end_compensation()
+        sup.latch(tick, StopKind.QUICK, verdict.kind, verdict.detail, verdict.node_id)
+
+    def compensation_setpoint(self, tick: int) -> HeldSetpoint | None:
+        """While one drive does not follow: this tick's setpoint on the commanded path for the
+        drives (None otherwise).  A path without a point for that drive quick-stops."""
+        measured = self.measured
+        if measured.compensation is None:
+            return None
+        if self._sup.state is WatchdogState.QUICK_STOP:
+            measured.end_compensation()
+            return None
+        setpoint = measured.compensation_setpoint(tick)
+        if setpoint is None:
+            self._measured_stop(tick, MeasuredVerdict(
+                COMPENSATION_LOST, "the commanded path has no setpoint where the "
+                "lagging drive now stands: quick stop", measured.compensation.node_id, False))
+        return setpoint
+
+    def _workspace_margin(self, x: float, y: float, z: float) -> float:
+        """The smallest workspace margin (mm) of tip (x, y, z): l_ins range, cone, box."""
+        m = self._workspace_m
+        self._bounds.workspace_into(m, x, y, z)
+        return min(m[:self._bounds.box_end])
 
     # ------------------------------------------------------------------ start pose
     def check_pose(self, tip_mm: Sequence[float], q4_rad: float = 0.0) -> tuple[str, ...]:
