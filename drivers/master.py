@@ -295,16 +295,21 @@ class SyncGrid:
         self.period_ns = round(period_s * 1e9)
         self.next_ns: int | None = None          # the next slot; None: the first SYNC sets it
 
+    def next_slot(self, now_ns: int) -> int:
+        """The slot :meth:`wait` takes at ``now_ns``: the next one (also when it passed less
+        than a period ago: the caller goes at once), else the latest one passed."""
+        if self.next_ns is None:
+            return now_ns
+        if now_ns - self.next_ns >= self.period_ns:
+            return self.next_ns + (now_ns - self.next_ns) // self.period_ns * self.period_ns
+        return self.next_ns
+
     def wait(self) -> int:
         """Sleep until the next slot and take it; returns the slot (ns)."""
         now = time.monotonic_ns()
-        if self.next_ns is None:
-            self.next_ns = now
-        elif now < self.next_ns:
-            time.sleep((self.next_ns - now) / 1e9)
-        elif now - self.next_ns >= self.period_ns:
-            self.next_ns += (now - self.next_ns) // self.period_ns * self.period_ns
-        slot = self.next_ns
+        slot = self.next_slot(now)
+        if now < slot:
+            time.sleep((slot - now) / 1e9)
         self.next_ns = slot + self.period_ns
         return slot
 
@@ -347,7 +352,7 @@ class SyncKeeper:
     def _run(self) -> None:
         grid = self._drives.grid
         while not self._halt.is_set():
-            slot = grid.slot_at_or_after(time.monotonic_ns())
+            slot = grid.next_slot(time.monotonic_ns())
             if self._until_ns is not None and slot >= self._until_ns:
                 return
             delay_s = (slot - time.monotonic_ns()) / 1e9
@@ -429,6 +434,17 @@ class _BringUp:
                     f"{d.boot_timeout_s:g} s; are the drives powered, on this bus "
                     f"({self.cfg.bus.interface} {self.cfg.bus.channel}), with these node ids?")
 
+    def measure(self, tick: int) -> tuple[float, float, float, float]:
+        """Where the drives stand, enabling nothing: SYNCs alone (no heartbeat yet, so the
+        drives' consumers do not start) until every drive has reported; the measured q1..q4
+        (axis units).  For a start that does its slow steps between this and :meth:`enable`."""
+        if not self._configured:
+            raise DriveError("measure() before configure(): the drives are not configured")
+        self._now = max(self._now, tick)
+        self._await_feedback(tick, beat=False)
+        return tuple(s.from_counts(c)
+                     for s, c in zip(self.scales, self._feedback_counts, strict=True))
+
     def enable(self, tick: int, *, fault_reset: bool = False) -> tuple[float, float, float, float]:
         """Shutdown 0x06 -> switch on 0x07 -> enable operation 0x0F per node, holding each
         drive's measured position; returns the measured q1..q4 (axis units).  If anything
@@ -467,14 +483,16 @@ class _BringUp:
             return not_before_ns
         return self.keeper.hand_over(not_before_ns)
 
-    def _await_feedback(self, tick: int) -> None:
-        """SYNCs alone until every drive has reported its statusword and position."""
+    def _await_feedback(self, tick: int, beat: bool = True) -> None:
+        """SYNCs alone (with the master heartbeat when due, if ``beat``) until every drive
+        has reported its statusword and position."""
         seen_before = list(self._feedback_seen)
         for _ in range(self.state_timeout_syncs + self.n_feedback):
-            self._sync_slot()
+            slot = self._sync_slot()
             if all(s > b for s, b in zip(self._feedback_seen, seen_before, strict=True)):
+                self._give_back(slot)
                 return
-            self._send_sync_only(tick)
+            self._send_sync_only(tick, beat)
         self._process()
         missing = [self._node_label(i) for i, (s, b) in
                    enumerate(zip(self._feedback_seen, seen_before, strict=True)) if s <= b]
@@ -532,9 +550,10 @@ class _BringUp:
         last_seen: list[tuple | None] = [None] * n
         words = [CW_DISABLE_VOLTAGE] * n
         for _ in range(8 * limit):
-            self._sync_slot()
+            slot = self._sync_slot()
             statuswords = [a.statusword for a in self.monitor.axes]
             if all(_enabled(sw) for sw in statuswords) and all(w == CW_ENABLE_OPERATION for w in words):
+                self._give_back(slot)       # the keeper or the loop sends in this slot
                 return
             for i, sw in enumerate(statuswords):
                 state = power_state(sw)
@@ -855,12 +874,19 @@ class CiA402Drives(_BringUp, _Stops, Drives):
                                f"nobody wrote could not be sent: {self._keeper_errors[-1]}")
             self._keeper_errors.clear()
 
-    def _sync_slot(self) -> None:
+    def _sync_slot(self) -> int | None:
         """Before the master sends a cycle of its own: in real time, wait for the next slot
-        of the SYNC grid; then take in what the drives answered."""
-        if self.realtime:
-            self.grid.wait()
+        of the SYNC grid (returned; None stepped); then take in what the drives answered."""
+        slot = self.grid.wait() if self.realtime else None
         self._process()
+        return slot
+
+    def _give_back(self, slot: int | None) -> None:
+        """A slot taken by :meth:`_sync_slot` in which the master sent nothing after all: the
+        next sender (the keeper, the loop, the next sequence) goes in it, late, so the grid
+        has no hole."""
+        if slot is not None:
+            self.grid.next_ns = slot
 
     def _send_cycle(self, tick: int, controlwords: Sequence[int]) -> bool:
         """The master heartbeat when due, RPDO1 (+RPDO2) per drive, then SYNC; no SYNC if any
@@ -921,9 +947,9 @@ class CiA402Drives(_BringUp, _Stops, Drives):
         self.counters["heartbeats_sent"] += 1
         self.counters["frames_sent"] += 1
 
-    def _send_sync_only(self, tick: int) -> None:
+    def _send_sync_only(self, tick: int, beat: bool = True) -> None:
         try:
-            if self._beat_due():
+            if beat and self._beat_due():
                 self._send_heartbeat()
             self.sync_tick = tick
             self.bus.send(self._sync)

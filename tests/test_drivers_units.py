@@ -347,6 +347,10 @@ def test_sync_grid_slots_are_a_fixed_grid():
     assert grid.slot_at_or_after(1_010_000_000) == 1_010_000_000
     assert grid.slot_at_or_after(1_010_000_001) == 1_020_000_000
     assert grid.slot_at_or_after(1_055_000_000) == 1_060_000_000
+    # wait() goes at once in a slot passed less than a period ago, else skips to the latest.
+    assert grid.next_slot(1_005_000_000) == 1_010_000_000
+    assert grid.next_slot(1_015_000_000) == 1_010_000_000
+    assert grid.next_slot(1_035_000_000) == 1_030_000_000
 
 
 def test_stop_report_says_which_drives_are_not_confirmed_disabled():

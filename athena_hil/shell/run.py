@@ -359,7 +359,8 @@ def _remove_if_empty(path: Path) -> bool:
 # --------------------------------------------------------------------------- the start
 @dataclasses.dataclass(frozen=True, slots=True)
 class StartedRun:
-    """Input open, drives enabled at ``q_meas``, the bumpless start tip."""
+    """Input open, drives at ``q_meas`` (configured and measured by :func:`start_run`,
+    enabled there by :func:`enable_drives`), the bumpless start tip."""
     drives: Drives
     close_drives: Callable[[], None]
     q_meas: tuple[float, ...]
@@ -368,8 +369,9 @@ class StartedRun:
 
 
 def start_run(args, plan: RunPlan, out: Path) -> StartedRun:
-    """Open the input, start and enable the drives, check the measured pose; on a refusal
-    everything opened is closed again and :class:`StartRefused` says why."""
+    """Open the input, start the drives and measure where they stand (not yet enabled),
+    check the measured pose; on a refusal everything opened is closed again and
+    :class:`StartRefused` says why."""
     try:
         plan.inputs.open(0.0)    # a missing space mouse refuses the run before the drives are enabled
     except InputError as exc:
@@ -389,8 +391,8 @@ def start_run(args, plan: RunPlan, out: Path) -> StartedRun:
 
 
 def _start_drives(args, plan: RunPlan, out: Path):
-    """The drive system, configured and enabled; returns (drives, closer, measured q, the
-    simulator's can.log writer or None)."""
+    """The drive system, configured and its position measured (not enabled); returns
+    (drives, closer, measured q, the simulator's can.log writer or None)."""
     from athena_hil.drivers.base import DriveError
 
     cfg = plan.cfg
@@ -412,7 +414,7 @@ def _start_drives(args, plan: RunPlan, out: Path):
         closer, can_log = drives.close, None
     try:
         drives.configure()
-        q_meas = drives.enable(0, fault_reset=args.fault_reset or cfg.drives.fault_reset_on_start)
+        q_meas = drives.measure(0)
     except DriveError as exc:
         closer()
         raise StartRefused(f"drive start-up failed: {exc}", "drive") from None
@@ -422,11 +424,28 @@ def _start_drives(args, plan: RunPlan, out: Path):
     return drives, closer, q_meas, can_log
 
 
-def _first_deadline(drives, not_before_ns: int) -> int:
-    """The loop's first deadline: the CiA 402 master's next SYNC slot at or after
-    ``not_before_ns`` (it keeps SYNC going until then); other drives: ``not_before_ns``."""
-    hand_over = getattr(drives, "hand_over", None)
-    return not_before_ns if hand_over is None else hand_over(not_before_ns)
+def enable_drives(args, plan: RunPlan, started: StartedRun) -> None:
+    """Enable the drives, the last step before the loop runs: the recorder, the real-time
+    settings, the loop itself and every other slow step of the start come before it, so the
+    SYNC the master keeps going from the first enable command to the loop's first cycle has
+    no gap (a drive with a SYNC watchdog faults on one).  The loop starts from the measured
+    pose (``started``): a drive that the enable finds moved by more than a tenth of its
+    following-error window since is refused.  A refusal is :class:`StartRefused`, with the
+    drives disabled (confirmed by statusword)."""
+    from athena_hil.drivers.base import DriveError
+
+    cfg = plan.cfg
+    try:
+        q = started.drives.enable(0, fault_reset=args.fault_reset or cfg.drives.fault_reset_on_start)
+    except DriveError as exc:
+        raise StartRefused(f"drive start-up failed: {exc}", "drive") from None
+    for ax, was, now, window in zip(cfg.drives.axes, started.q_meas, q,
+                                    cfg.drives.following_error_window, strict=True):
+        if not abs(now - was) <= 0.1 * window:
+            raise StartRefused(f"{ax.name} (node {ax.node_id}) moved from {was:.6g} to {now:.6g} "
+                               f"between the measurement and the enable, expected it at rest "
+                               f"(within {0.1 * window:g}, a tenth of its following-error "
+                               "window); refusing to start", "pose")
 
 
 def bumpless_start(cfg: RobotConfig, kin: Kinematics, q_meas) -> tuple[float, float, float]:
@@ -538,15 +557,16 @@ def _run_loop(args, plan: RunPlan, started: StartedRun, out: Path, signals: "_Si
             raise StartRefused(f"cannot write {out / SUMMARY_FILE}: {exc.strerror or exc}",
                                "recorder") from None
         status = _StatusLine(cfg) if sys.stdout.isatty() else None
-        print(f"run: started, recording to {out}/ (Ctrl-C stops)", flush=True)
         loop = ControlLoop(cfg, plan.kin, plan.inputs, started.drives, recorder, scheduler,
                            start_tip_mm=started.tip0_mm, start_q=started.q_meas,
                            duration_ticks=plan.duration_ticks, stop_request=signals,
                            status=status, loop_faults=plan.faults.loop)
+        enable_drives(args, plan, started)
+        print(f"run: started, recording to {out}/ (Ctrl-C stops)", flush=True)
         if not args.fast:
             # The first deadline on the drives' SYNC grid: the master keeps SYNC going until
             # the loop's first cycle sends it, so the drives see no gap.
-            scheduler.next_deadline_ns = _first_deadline(started.drives, clock.now_ns() + period_ns)
+            scheduler.next_deadline_ns = started.drives.hand_over(clock.now_ns() + period_ns)
             plan.inputs.set_start_time(scheduler.next_deadline_ns * 1e-9)
         signals.raising = False        # from here a signal is the loop's stop request
         result = loop.run()
