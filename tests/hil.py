@@ -49,6 +49,11 @@ STOP_TIMEOUT_S = 5.0
 #: (a test of the bus must not end in a stop of the loop's timing).
 TOLERATED_OVERRUNS = 1_000_000
 _SERVER_URL = re.compile(r"Connect using channel 'ws://localhost:(\d+)/'")
+#: SCHED_FIFO priority of the bus relay and of sim-drives where the user may set one: below the
+#: loop's (loop.realtime.fifo_priority, 80), above everything else, so the two processes that
+#: stand in for the CAN wire and the drives answer a SYNC within the feedback period even on a
+#: machine busy with other work.  Without the permission they run with normal scheduling.
+BENCH_FIFO_PRIORITY = 70
 COB_EMCY, COB_HEARTBEAT = 0x080, 0x700
 
 
@@ -81,6 +86,12 @@ def vcan0_missing() -> str | None:
     return None
 
 
+def _prefer_realtime(proc: subprocess.Popen) -> None:
+    """SCHED_FIFO for ``proc`` (its threads started later inherit it), if permitted."""
+    with contextlib.suppress(PermissionError, ProcessLookupError, AttributeError, OSError):
+        os.sched_setscheduler(proc.pid, os.SCHED_FIFO, os.sched_param(BENCH_FIFO_PRIORITY))
+
+
 def _stop_process(proc: subprocess.Popen, sig: int = signal.SIGTERM) -> int:
     """Signal ``proc`` and wait for it (bounded); kill it if it does not end.  Its exit code."""
     if proc.poll() is None:
@@ -104,6 +115,7 @@ class RemoteCanServer:
             [sys.executable, "-m", "can_remote", "--interface", "virtual", "--channel", channel,
              "--host", REMOTE_HOST, "--port", "0"],
             stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        _prefer_realtime(self.proc)             # before any client connects (a thread each)
         try:
             port = self._await_port()
         except BaseException:
@@ -197,6 +209,7 @@ class SimDrives:
                "-i", endpoint.interface, "-c", endpoint.channel, "-b", str(endpoint.bitrate), *args]
         self.proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT,
                                      stdin=subprocess.DEVNULL)
+        _prefer_realtime(self.proc)
 
     def log(self) -> str:
         return self.log_path.read_text(errors="replace")
