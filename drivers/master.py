@@ -468,6 +468,11 @@ class _BringUp:
                 raise DriveError(f"{exc}; {report.describe()}") from None
             raise
         self._controlword = CW_ENABLE_OPERATION
+        # What the drives reported before they were enabled (an EMCY at power-on, the FAULT
+        # a reset cleared) is over: the enable verified every drive's state.  Logged, not
+        # passed on to the loop.
+        for event in self.monitor.take_events():
+            logger.info("before the enable: %s", event.detail)
         self.monitor.set_expect_enabled(True)
         self.monitor.start_watch(tick)
         if self.realtime:

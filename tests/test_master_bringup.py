@@ -396,6 +396,9 @@ def test_a_drive_in_fault_at_start_is_refused_naming_its_error_code(system):
     assert_all_disabled(s, s.drives.stop_report)
     assert s.drives.enable(0, fault_reset=True) == pytest.approx(Q0, abs=1e-5)
     assert s.states() == [PowerState.OPERATION_ENABLED] * 4
+    # The FAULT the reset cleared (and its EMCY) is not passed on to the loop as a new one.
+    assert s.drives.poll_events(0) == []
+    assert run(s.drives, 5) == []
 
 
 def test_a_drive_under_local_control_is_refused_before_any_enable_command(system):
