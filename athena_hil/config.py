@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import functools
 import importlib.resources
+import itertools
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -718,6 +720,7 @@ def parse_config(data: Any, source: str = "<config>") -> RobotConfig:
     cfg = RobotConfig(source, geometry, kin, timing, command, tip, limits, watchdog, loop,
                       drives, bus, simulator)
     check_bus_load(cfg)
+    check_lag_detection(cfg)
     return dataclasses.replace(cfg, warnings=tuple(config_warnings(cfg)))
 
 
@@ -732,6 +735,81 @@ def check_bus_load(cfg: RobotConfig, key: str = "bus.bitrate") -> None:
             f"{cfg.timing.setpoint_period_s:g} s needs {load.describe()}, expected at most "
             f"{REFUSE_FRACTION:.0%}: lower the rate, raise drives.feedback_period_s "
             "(feedback every n-th SYNC) or the bitrate")
+
+
+def check_lag_detection(cfg: RobotConfig) -> None:
+    """Refuse a configuration in which a drive can lag further at the tip than the clearance
+    before anything sees it.
+
+    Two checks see a lagging drive: the drive's following-error window (0x6065, joint
+    space) and the watchdog's measured tip (watchdog.tip_deviation_mm, tip space).  The
+    window's worst effect at the tip is its Jacobian bound over the workspace
+    (:func:`window_tip_effect_mm`); the first check to fire bounds the lag nobody sees, and
+    that must not exceed watchdog.limit_clearance_mm (docs/safety.md)."""
+    wd, window = cfg.watchdog, cfg.drives.following_error_window
+    effect = window_tip_effect_mm(cfg)
+    if min(effect, wd.tip_deviation_mm) <= wd.limit_clearance_mm:
+        return
+    raise ConfigError(
+        f"{cfg.source}: key 'drives.following_error_window': found {list(window)}, whose lag moves "
+        f"the tip up to {effect:.3g} mm (Jacobian bound over the workspace), with "
+        f"watchdog.tip_deviation_mm = {wd.tip_deviation_mm:g}; expected the window or "
+        f"tip_deviation_mm to keep a lagging drive's tip within watchdog.limit_clearance_mm = "
+        f"{wd.limit_clearance_mm:g} mm: a smaller tip_deviation_mm or window, or a larger clearance")
+
+
+def window_tip_effect_mm(cfg: RobotConfig) -> float:
+    """The most that q1..q3, each lagging by its following-error window, move the tip: max over
+    the workspace of sum_j |dX/dq_j| w_j (dX/dq = -A^-1), on a grid of 13 points per box edge
+    (or over the cone and l_ins shell without a box).  Only points the watchdog lets the tip
+    reach count: reachable, with every point watchdog.kinematic_margin_mm away (26
+    directions) reachable too (A^-1 grows without bound at the reachability boundary); 0 if
+    none is left."""
+    ws = cfg.limits.workspace
+    return _window_tip_effect_mm(cfg.geometry, cfg.kinematics, ws.l_ins_mm, ws.cone_axis,
+                                 ws.cone_half_angle_rad, ws.box_mm,
+                                 tuple(cfg.drives.following_error_window[:3]),
+                                 cfg.watchdog.kinematic_margin_mm)
+
+
+@functools.lru_cache(maxsize=16)
+def _window_tip_effect_mm(geometry: Geometry, kinematics: KinematicsConfig, l_ins_mm, cone_axis,
+                          half_angle_rad: float, box_mm, window, kinematic_margin_mm: float) -> float:
+    # Imported here: the kinematics import this module.
+    import numpy as np
+
+    from athena_hil.core.kinematics import Kinematics
+
+    n = 13
+    if box_mm is not None:
+        axes = [np.linspace(lo, hi, n) for lo, hi in box_mm]
+        tips = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    else:
+        a = np.array(cone_axis)
+        u = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+        u /= np.linalg.norm(u)
+        w = np.cross(a, u)
+        l, th, ph = np.meshgrid(np.linspace(*l_ins_mm, n), np.linspace(0.0, half_angle_rad, n),
+                                np.linspace(0.0, 2.0 * math.pi, 4 * n, endpoint=False), indexing="ij")
+        radial = (np.cos(th)[..., None] * a + np.sin(th)[..., None]
+                  * (np.cos(ph)[..., None] * u + np.sin(ph)[..., None] * w))
+        tips = (l[..., None] * radial).reshape(-1, 3)
+    l = np.linalg.norm(tips, axis=-1)
+    inside = ((l >= l_ins_mm[0] - 1e-9) & (l <= l_ins_mm[1] + 1e-9)
+              & (tips @ np.array(cone_axis) >= l * math.cos(half_angle_rad) - 1e-9))
+    kin = Kinematics(geometry, kinematics)
+    tips = tips[inside]
+    if not len(tips):
+        return 0.0
+    ok = kin.reachable(tips)
+    for d in itertools.product((-1.0, 0.0, 1.0), repeat=3):
+        if any(d):
+            ok &= kin.reachable(tips + kinematic_margin_mm * np.array(d) / np.linalg.norm(d))
+    tips = tips[ok]
+    if not len(tips):
+        return 0.0
+    d = np.linalg.inv(kin.jacobian(tips))
+    return float((np.linalg.norm(d, axis=-2) * np.array(window)).sum(-1).max())
 
 
 def config_warnings(cfg: RobotConfig) -> list[str]:

@@ -5,12 +5,13 @@ Drawn from the run's files (``trajectory.csv``, ``events.csv``, ``timing.csv``,
 ``config``, or ``--config``):
 
 - the tip path in three projections (x-y, x-z, y-z), each a slice through the
-  path's median third coordinate, with the configured workspace limits
+  path's median third coordinate, the commanded tip and the drives' measured
+  one (FK of their feedback) beside it, with the configured workspace limits
   (l_ins range, cone, box), the clearance band (``watchdog.limit_clearance_mm``)
   and the slowdown zone: where the watchdog limits the top level's approach
   speed, clearance + v_top x ``watchdog.slowdown_time_s`` from a limit; the
   kinematic reachability boundary dashed;
-- q1, q2, q3 against their position limits;
+- q1, q2, q3 against their position limits, the measured joints beside them;
 - the tip velocity and acceleration against the top level and a_max;
 - the joint speeds and accelerations as fractions of their limits;
 - det(A) normalised against det_warn and det_stop;
@@ -46,6 +47,10 @@ PLOT_COLUMNS = ("time_s", "x_mm", "y_mm", "z_mm", "vx_mm_s", "vy_mm_s", "vz_mm_s
                 "ax_mm_s2", "ay_mm_s2", "az_mm_s2", "q1_mm", "q2_mm", "q3_rad", "q4_rad",
                 "dq1_mm_s", "dq2_mm_s", "dq3_rad_s", "dq4_rad_s", "ddq1_mm_s2", "ddq2_mm_s2",
                 "ddq3_rad_s2", "ddq4_rad_s2", "det_A_normalised", "state", "tick")
+#: The drives' feedback and its tip, drawn when the run recorded them.
+MEASURED_COLUMNS = ("mq1_mm", "mq2_mm", "mq3_rad", "mq4_rad", "mx_mm", "my_mm", "mz_mm",
+                    "tip_deviation_mm")
+NO_MEASURED = "the run recorded no measured joints (trajectory.csv without mq*, mx_mm ...)"
 JOINTS = (("q1_mm", "dq1_mm_s", "ddq1_mm_s2", "mm"), ("q2_mm", "dq2_mm_s", "ddq2_mm_s2", "mm"),
           ("q3_rad", "dq3_rad_s", "ddq3_rad_s2", "rad"), ("q4_rad", "dq4_rad_s", "ddq4_rad_s2", "rad"))
 TIMING_NOT_MEASURED = ("wake latency and compute time: not measured (stepped clock), "
@@ -89,13 +94,16 @@ def load_run(run_dir: Path, config_path: str | None = None) -> RunData:
         raise PlotError(f"{run_dir}: not a run directory (not found or not a directory)")
     notes: list[str] = []
     try:
-        _, rows = read_csv_rows(run_dir / "trajectory.csv", PLOT_COLUMNS)
+        header, rows = read_csv_rows(run_dir / "trajectory.csv", PLOT_COLUMNS)
     except RecorderError as exc:
         raise PlotError(str(exc)) from None
     if not rows:
         raise PlotError(f"{run_dir / 'trajectory.csv'}: no cycles recorded (an empty run)")
     columns = {}
-    for name in PLOT_COLUMNS:
+    measured = tuple(MEASURED_COLUMNS) if all(c in header for c in MEASURED_COLUMNS) else ()
+    if not measured:
+        notes.append(NO_MEASURED)
+    for name in PLOT_COLUMNS + measured:
         if name == "state":
             continue
         try:
@@ -196,6 +204,7 @@ _LIMIT = "#b2182b"
 _ZONE = "#fdb863"
 _CLEAR = "#f4a582"
 _OUTSIDE = "#d9d9d9"
+_MEASURED = "#1b7837"     # the drives' measured joints and tip
 
 
 def draw(run: RunData):
@@ -286,9 +295,14 @@ def _draw_projection(ax, run: RunData, tip: np.ndarray, i: int, j: int) -> None:
     ax.plot(tip[:, i], tip[:, j], color="black", linewidth=1.2)
     ax.plot(tip[0, i], tip[0, j], "o", color="green")
     ax.plot(tip[-1, i], tip[-1, j], "X", color="black")
-    handles += [Line2D([], [], color="black", label="tip path"),
+    handles += [Line2D([], [], color="black", label="tip path (commanded)"),
                 Line2D([], [], marker="o", color="green", linestyle="", label="start"),
                 Line2D([], [], marker="X", color="black", linestyle="", label="end")]
+    measured = _measured_tip(run)
+    if measured is not None:
+        ax.plot(measured[:, i], measured[:, j], color=_MEASURED, linewidth=1.0, linestyle="dashed")
+        handles.append(Line2D([], [], color=_MEASURED, linestyle="dashed",
+                              label="measured tip (drives' feedback)"))
     ax.set_xlim(lo[0], hi[0])
     ax.set_ylim(lo[1], hi[1])
     ax.set_aspect("equal", adjustable="box")
@@ -298,10 +312,21 @@ def _draw_projection(ax, run: RunData, tip: np.ndarray, i: int, j: int) -> None:
     ax.legend(handles=handles, fontsize=7, loc="best")
 
 
+def _measured_tip(run: RunData) -> np.ndarray | None:
+    """The measured tip per cycle (NaN before the first feedback); None if not recorded."""
+    c = run.columns
+    if "mx_mm" not in c:
+        return None
+    return np.stack([c["mx_mm"], c["my_mm"], c["mz_mm"]], axis=1)
+
+
 def _draw_joint(ax, run: RunData, index: int) -> None:
     name, _, _, unit = JOINTS[index]
     t = run.columns["time_s"]
-    ax.plot(t, run.columns[name], color="black", linewidth=1.2, label=name)
+    ax.plot(t, run.columns[name], color="black", linewidth=1.2, label=f"{name} (setpoint held)")
+    if f"m{name}" in run.columns:
+        ax.plot(t, run.columns[f"m{name}"], color=_MEASURED, linewidth=1.0, linestyle="dashed",
+                label=f"m{name} (measured)")
     if run.cfg is not None:
         lo, hi = run.cfg.limits.joints.position[index]
         key = f"limits.joints.{name}"
@@ -427,7 +452,8 @@ def summary_lines(run: RunData) -> list[str]:
              f"mode: {s.get('mode', '?')}   input: {s.get('input', '?')}   config: {s.get('config', '?')}",
              f"cycles: {len(run.columns['time_s'])}   overruns: {s.get('overruns', '?')}   "
              f"records lost: {records.get('records_lost', '?')}",
-             f"stop: {s.get('stop_reason') or 'none'}"]
+             f"stop: {s.get('stop_reason') or 'none'}",
+             _tip_line(run)]
     shown = run.events[:MAX_EVENT_MARKS]
     lines += [f"  {ev.time_s:8.3f} s  {ev.kind}: {ev.detail}" for ev in shown[:12]]
     if len(run.events) > 12:
@@ -436,6 +462,25 @@ def summary_lines(run: RunData) -> list[str]:
                         if len(run.events) > MAX_EVENT_MARKS else ""))
     lines += [f"note: {n}" for n in run.notes]
     return lines
+
+
+def _tip_line(run: RunData) -> str:
+    """Where the drives ended beside where they were sent, and their largest deviation."""
+    s = run.summary
+
+    def fmt(tip) -> str:
+        if not isinstance(tip, list) or len(tip) != 3:
+            return "unknown"
+        return "[" + ", ".join(f"{float(c):.3f}" for c in tip) + "] mm"
+
+    line = (f"final tip: measured {fmt(s.get('final_tip_mm'))}, commanded "
+            f"{fmt(s.get('final_commanded_tip_mm'))}")
+    dev = run.columns.get("tip_deviation_mm")
+    if dev is not None and np.isfinite(dev).any():
+        k = int(np.nanargmax(dev))
+        line += (f"; largest measured tip deviation {dev[k]:.3f} mm at "
+                 f"{run.columns['time_s'][k]:.3f} s")
+    return line
 
 
 def _draw_summary(ax, run: RunData, width: int) -> None:

@@ -25,6 +25,13 @@ Beside them: ``cycles``, ``overruns``, ``skipped_deadlines``,
 ``nominal_period_us`` and ``note2_estimate_ms`` = T_S + t_s + median compute,
 the paper's Note 2 estimate of d_I, next to the measured delay.
 
+Where the drives went, beside where they were sent (``trajectory.csv`` and
+``summary.json``): ``tip_deviation_mm``, the same statistics of the distance
+between the drives' measured tip and the commanded tip they were following, over
+the cycles with new feedback; ``final_tip_mm`` (measured), ``final_commanded_tip_mm``
+and ``final_tip_offset_mm`` between them.  A run recorded without the measured
+columns has them as ``null``.
+
 A stepped run (``--fast``) has no wall clock: its wake latency, period jitter,
 compute time and SYNC jitter (and so the Note 2 estimate) are **not measured**:
 ``null`` in the JSON, "not measured (stepped clock)" in the table, never 0.
@@ -57,6 +64,7 @@ from typing import Sequence
 from athena_hil.shell.recorder import RecorderError, read_csv_rows
 
 TIMING_FILE = "timing.csv"
+TRAJECTORY_FILE = "trajectory.csv"
 SUMMARY_FILE = "summary.json"
 CAN_LOG_FILE = "can.log"
 TIMING_COLUMNS = ("tick", "deadline_ns", "wake_ns", "compute_done_ns", "sent_ns", "frames_sent",
@@ -212,6 +220,12 @@ def load_summary(path: Path) -> dict:
     }
     for key in ("cycles", "overruns", "skipped_deadlines"):
         out[key] = _number(summary, key, path, integer=True) if ended else None
+    for key in ("final_tip_mm", "final_commanded_tip_mm"):
+        tip = summary.get(key) if ended else None
+        if tip is not None and not (isinstance(tip, list) and len(tip) == 3 and all(
+                isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) for c in tip)):
+            raise RunRecordError(f"{path}: {key} = {tip!r}, expected [x, y, z] (mm) or null")
+        out[key] = tip
     mode = summary.get("mode")
     if not isinstance(mode, str) or not mode.endswith((" real-time", " stepped")):
         raise RunRecordError(f"{path}: mode = {mode!r}, expected e.g. 'sim real-time', "
@@ -414,7 +428,38 @@ def analyse_run(run_dir: Path) -> TimingReport:
     scalars.update(bus_scalars)
     records = {r.name: r for r in (wake, jitter, compute, sync, delay)}
     scalars.update(_note2(summary, compute))
+    scalars.update(_measured_tip(run_dir, summary))
     return TimingReport(run_dir, records, scalars, tuple(warnings))
+
+
+def _measured_tip(run_dir: Path, summary: dict) -> dict:
+    """The measured tip beside the commanded one: the deviation over the cycles with new
+    feedback (trajectory.csv) and the final tips (summary.json)."""
+    final, commanded = summary["final_tip_mm"], summary["final_commanded_tip_mm"]
+    offset = (None if final is None or commanded is None else math.dist(final, commanded))
+    out = {"final_tip_mm": final, "final_commanded_tip_mm": commanded, "final_tip_offset_mm": offset,
+           "tip_deviation_mm": None}
+    path = run_dir / TRAJECTORY_FILE
+    if not path.exists():
+        return out
+    try:
+        header, rows = read_csv_rows(path, ("tick",))
+    except RecorderError as exc:
+        raise RunRecordError(str(exc)) from None
+    if "tip_deviation_mm" not in header:
+        return out
+    nm, last = [], None
+    for i, row in enumerate(rows, start=2):
+        try:
+            tick, dev = int(row["feedback_tick"]), float(row["tip_deviation_mm"])
+        except ValueError:
+            raise RunRecordError(f"{path}: line {i}: feedback_tick {row['feedback_tick']!r}, "
+                                 f"tip_deviation_mm {row['tip_deviation_mm']!r}, expected numbers") from None
+        if tick != last and math.isfinite(dev):     # once per feedback SYNC
+            nm.append(round(dev * 1e6))
+        last = tick
+    out["tip_deviation_mm"] = summarise(nm, 1e6)
+    return out
 
 
 def _count_warnings(run_dir: Path, summary: dict, n: int) -> list[str]:
@@ -542,11 +587,26 @@ def format_table(report: TimingReport) -> str:
                  f"over {s['input_changes']} changes; Note 2 estimate "
                  + (NOT_MEASURED_STEPPED if note2 is None else f"{note2:.3f} ms")
                  + f" ({s['note2_estimate_method']})")
+    lines.append(_tip_line(s))
     for name, rec in report.records.items():
         lines.append(f"  {name}: {rec.source}")
     lines.append(f"percentiles: {PERCENTILE_METHOD}; median: {MEDIAN_METHOD}")
     lines.extend(f"warning: {w}" for w in report.warnings)
     return "\n".join(lines)
+
+
+def _tip_line(s: dict) -> str:
+    """The measured tip beside the commanded one, in one line."""
+    def tip(t) -> str:
+        return "none" if t is None else "[" + ", ".join(f"{c:.4f}" for c in t) + "] mm"
+
+    line = (f"final tip: measured {tip(s['final_tip_mm'])}, commanded {tip(s['final_commanded_tip_mm'])}"
+            + ("" if s["final_tip_offset_mm"] is None else f" ({s['final_tip_offset_mm']:.4f} mm apart)"))
+    d = s["tip_deviation_mm"]
+    if d is None or not d["count"]:
+        return line + "; measured tip deviation: not recorded"
+    return (line + f"; measured tip deviation from the commanded tip over {d['count']} feedbacks: "
+            f"median {d['median']:.4f}, p99 {d['p99']:.4f}, max {d['max']:.4f} mm")
 
 
 def plot_histograms(report: TimingReport, path: Path) -> None:

@@ -28,8 +28,7 @@ from athena_hil.config import RobotConfig
 from athena_hil.core.command import CommandMapper, MappedCommand
 from athena_hil.core.kinematics import JointState, Kinematics, NonFiniteInputError, UnreachableError
 from athena_hil.core.smoothing import Smoother, SmootherOutput
-from athena_hil.core.watchdog import (HeldSetpoint, JointDecision, MeasuredPose, TargetDecision, Watchdog,
-                                      WatchdogState)
+from athena_hil.core.watchdog import HeldSetpoint, JointDecision, MeasuredPose, TargetDecision, Watchdog, WatchdogState
 from athena_hil.drivers.base import AxisFeedback, DriveEvent
 
 #: A stage probe: called with a stage's name right after that stage ran (the benchmark

@@ -3,8 +3,9 @@
 ``trajectory.csv`` begins with the columns that the design contract fixes, in its
 order (tip, joints, det(A), scale, state); the columns that replay and the
 reliability tools need follow, then what the drives reported: their measured joints
-and the tip of those (NaN until the first feedback), beside the commanded ones.  A column cannot drift from its value: the header
-is the record's field list, and each row is built by keyword.
+and the tip of those (NaN until the first feedback), beside the commanded ones.  A
+column cannot drift from its value: the header is the record's field list, and each
+row is built by keyword.
 """
 
 from __future__ import annotations

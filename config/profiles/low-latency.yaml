@@ -71,6 +71,8 @@ watchdog:
   kinematic_margin_mm: 2.0 # stop this far before a reachability boundary
   limit_clearance_mm: 0.5  # come to rest at least this far (tip) inside workspace and joint limits
   slowdown_time_s: 0.5     # near a boundary: approach speed <= remaining distance / this
+  tip_deviation_mm: 0.15   # the drives' measured tip may lag the commanded one by this;
+                           # beyond it a drive does not follow (docs/safety.md)
   input_timeout_s: 0.5     # no input report for this long while deflected: fault
   max_consecutive_overruns: 5
 

@@ -31,8 +31,14 @@ from athena_hil.core.command import MappedCommand
 from athena_hil.core.kinematics import JointState, Kinematics, UnreachableError
 from athena_hil.core.smoothing import Smoother
 from athena_hil.core.watchdog.boundaries import DET_CLEARANCE_FRACTION, GRADIENT_REFRESH_MM, Boundaries
-from athena_hil.core.watchdog.measured import (COMPENSATION_LOST, HeldSetpoint, MeasuredPose, MeasuredTip,
-                                               MeasuredVerdict, SingleDriveGuard)
+from athena_hil.core.watchdog.measured import (
+    COMPENSATION_LOST,
+    HeldSetpoint,
+    MeasuredPose,
+    MeasuredTip,
+    MeasuredVerdict,
+    SingleDriveGuard,
+)
 from athena_hil.core.watchdog.shaping import CREEP_FRACTION, JOINT_SPEED_FRACTION, Limit, Shaper
 from athena_hil.core.watchdog.stop_predictor import StopPredictor, stop_reach
 from athena_hil.core.watchdog.supervision import (

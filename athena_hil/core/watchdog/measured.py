@@ -30,8 +30,9 @@ from athena_hil.core.kinematics import FKError, Kinematics, UnreachableError
 from athena_hil.drivers.base import AxisFeedback
 from athena_hil.drivers.busload import config_feedback_divisor
 
-#: The chord Newton steps from the commanded tip stop when a step is at most this (mm).
-TIP_TOLERANCE_MM = 1e-6
+#: The chord Newton steps from the commanded tip stop when a step is at most this (mm): a
+#: tenth of a micrometre, below the drives' count resolution (1 um on q1, q2).
+TIP_TOLERANCE_MM = 1e-4
 #: Steps before the solver gives up and asks the closed-form FK (Kinematics.fk).
 MAX_NEWTON_STEPS = 8
 #: A at the commanded tip is computed again when that tip has moved this far (max-norm, mm).
@@ -116,21 +117,29 @@ class TipSolver:
         if at is None or max(abs(tip[0] - at[0]), abs(tip[1] - at[1]),
                              abs(tip[2] - at[2])) > JACOBIAN_REFRESH_MM:
             self._a_tip = tip
-            try:
-                # Column j of A is -(dq) of the tip moving along e_j (the exact jet of the IKM).
-                cols = []
-                for e in ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)):
-                    js = self.kin.joint_state(tip[0], tip[1], tip[2], *e, 0.0, 0.0, 0.0)
-                    cols.append((-js.dq1_mm_s, -js.dq2_mm_s, -js.dq3_rad_s))
-            except (UnreachableError, ValueError):
-                self._a = self._a_inv = None
-                return
-            self._a = tuple((cols[0][i], cols[1][i], cols[2][i]) for i in range(3))
-            self._a_inv = _inverse3(self._a)
+            self._a, self._a_inv = self._matrices(tip)
+
+    def _matrices(self, tip: Tip):
+        """(rows of A, rows of A^-1) at ``tip``: (None, None) out of reach, A^-1 None if singular."""
+        try:
+            # Column j of A is -(dq) of the tip moving along e_j (the exact jet of the IKM).
+            cols = []
+            for e in ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)):
+                js = self.kin.joint_state(tip[0], tip[1], tip[2], *e, 0.0, 0.0, 0.0)
+                cols.append((-js.dq1_mm_s, -js.dq2_mm_s, -js.dq3_rad_s))
+        except (UnreachableError, ValueError):
+            return None, None
+        a = tuple((cols[0][i], cols[1][i], cols[2][i]) for i in range(3))
+        return a, _inverse3(a)
 
     def solve(self, q: Sequence[float], start_tip: Tip, start_q: Sequence[float] | None = None) -> Tip:
         """The tip whose IKM is ``q`` (q1_mm, q2_mm, q3_rad), from ``start_tip`` nearby whose
-        IKM is ``start_q`` (computed when not given); raises FKError if there is none."""
+        IKM is ``start_q`` (computed when not given); raises FKError if there is none.
+
+        A step is accepted as the last when it is at most TIP_TOLERANCE_MM and at most half
+        the step before (the steps shrink at least geometrically by 1/2 then, so the error
+        left is below the step).  Steps that shrink more slowly (far from the start tip)
+        take A at the present iterate: Newton's own steps from there."""
         inv = self.a_inverse(start_tip)
         if inv is not None:
             x, y, z = start_tip
@@ -139,14 +148,21 @@ class TipSolver:
                     ps = self.kin.point_state(x, y, z)
                     start_q = (ps.q1_mm, ps.q2_mm, ps.q3_rad)
                 r0, r1, r2 = q[0] - start_q[0], q[1] - start_q[1], q[2] - start_q[2]
+                last = math.inf
                 for _ in range(MAX_NEWTON_STEPS):
                     (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = inv
                     dx = -(a0 * r0 + a1 * r1 + a2 * r2)
                     dy = -(b0 * r0 + b1 * r1 + b2 * r2)
                     dz = -(c0 * r0 + c1 * r1 + c2 * r2)
                     x, y, z = x + dx, y + dy, z + dz
-                    if max(abs(dx), abs(dy), abs(dz)) <= TIP_TOLERANCE_MM:
+                    size = max(abs(dx), abs(dy), abs(dz))
+                    if size <= TIP_TOLERANCE_MM and size <= 0.5 * last:
                         return (x, y, z)
+                    if size > 0.5 * last:
+                        inv = self._matrices((x, y, z))[1]
+                        if inv is None:
+                            break
+                    last = size
                     ps = self.kin.point_state(x, y, z)
                     r0, r1, r2 = q[0] - ps.q1_mm, q[1] - ps.q2_mm, q[2] - ps.q3_rad
             except (UnreachableError, ValueError):
@@ -324,25 +340,25 @@ class SingleDriveGuard:
         self._workspace_into = workspace_into
         self._names = tuple(names)
         self._m = [0.0] * len(names)
-        self._box = ws.box_mm is not None
         self._axis = ws.cone_axis
         self._sin, self._cos = math.sin(ws.cone_half_angle_rad), math.cos(ws.cone_half_angle_rad)
 
-    def normals(self, x: float, y: float, z: float) -> list[Tip]:
-        """The inward unit normals of the workspace limits at a tip (their margins' gradients)."""
+    def normal(self, b: int, x: float, y: float, z: float) -> Tip:
+        """The inward unit normal of workspace limit ``b`` at a tip (its margin's gradient):
+        l_ins min and max, the cone, then the box faces x, y, z (min, max)."""
+        if b >= 3:
+            return _BOX_NORMALS[b - 3]
         l = math.sqrt(x * x + y * y + z * z)
-        radial = (x / l, y / l, z / l)
+        if b < 2:
+            sign = 1.0 if b == 0 else -1.0
+            return (sign * x / l, sign * y / l, sign * z / l)
         a = self._axis
         along = x * a[0] + y * a[1] + z * a[2]
         perp = (x - along * a[0], y - along * a[1], z - along * a[2])
         pn = math.sqrt(perp[0] ** 2 + perp[1] ** 2 + perp[2] ** 2)
         u = (0.0, 0.0, 0.0) if pn == 0.0 else (perp[0] / pn, perp[1] / pn, perp[2] / pn)
-        out = [radial, (-radial[0], -radial[1], -radial[2]),
-               tuple(self._sin * a[i] - self._cos * u[i] for i in range(3))]
-        if self._box:
-            out += [(1.0, 0.0, 0.0), (-1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, -1.0, 0.0),
-                    (0.0, 0.0, 1.0), (0.0, 0.0, -1.0)]
-        return out
+        return (self._sin * a[0] - self._cos * u[0], self._sin * a[1] - self._cos * u[1],
+                self._sin * a[2] - self._cos * u[2])
 
     def limit(self, tip: Tip, T: list[float]) -> tuple[float, str] | None:
         """Scale T[0:3] in place; return (scale, what limited it) when it scaled."""
@@ -352,21 +368,22 @@ class SingleDriveGuard:
             return None
         m = self._m
         self._workspace_into(m, *tip)
-        count = len(self._names)
-        # |T + D_j (A_j . T)| <= |T| (1 + |D_j| |A_j|): limits farther than that many
-        # reaction times cannot be reached (the common case: nothing else computed).
+        # |T + D_j (A_j . T)| <= |T| (1 + |D_j| |A_j|): a limit farther than that for the
+        # reaction time cannot be reached (most ticks: every limit).
         gain = max(math.sqrt(inv[0][j] ** 2 + inv[1][j] ** 2 + inv[2][j] ** 2)
                    * math.sqrt(a[j][0] ** 2 + a[j][1] ** 2 + a[j][2] ** 2) for j in range(3))
-        if min(m[:count]) > self.reaction_s * speed * (1.0 + gain):
+        reach = self._undetected_mm + self.reaction_s * speed * (1.0 + gain)
+        near = [b for b in range(len(self._names)) if m[b] < reach]
+        if not near:
             return None
         best, what = 1.0, ""
         aT = [a[j][0] * T[0] + a[j][1] * T[1] + a[j][2] * T[2] for j in range(3)]
-        for b, n in enumerate(self.normals(*tip)):
+        for b in near:
+            n = self.normal(b, *tip)
             nT = n[0] * T[0] + n[1] * T[1] + n[2] * T[2]
             for j in range(3):
-                # n . D_j with D_j = -(column j of A^-1)
-                nD = -(n[0] * inv[0][j] + n[1] * inv[1][j] + n[2] * inv[2][j])
-                inward = nT + nD * aT[j]
+                # The inward speed with joint j stopped: n . (T + D_j (A_j . T)), D_j = -A^-1[:, j].
+                inward = nT - (n[0] * inv[0][j] + n[1] * inv[1][j] + n[2] * inv[2][j]) * aT[j]
                 if inward < 0.0:
                     s = max(0.0, m[b] - self._undetected_mm) / (self.reaction_s * -inward)
                     if s < best:
@@ -378,6 +395,10 @@ class SingleDriveGuard:
         T[1] *= best
         T[2] *= best
         return best, what
+
+
+_BOX_NORMALS: tuple[Tip, ...] = ((1.0, 0.0, 0.0), (-1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, -1.0, 0.0),
+                                 (0.0, 0.0, 1.0), (0.0, 0.0, -1.0))
 
 
 WorkspaceMargins = Callable[[float, float, float], float]
@@ -492,9 +513,10 @@ class MeasuredTip:
 
         Joint j explains it when the commanded path has a point (any setpoint kept, or
         between two) whose tip, with joint j moved to where it was measured, is within half
-        the deviation limit of the measured tip (:func:`path_residual`); the other joints
-        then follow the path, only later by their usual lag.  If the measured tip is as
-        near the path itself, the drives lag together, and no single one is to blame."""
+        the deviation limit of the measured tip (:func:`path_residual`), and at most a
+        quarter of the measured tip's distance from the path itself; the other joints then
+        follow the path, only later by their usual lag.  A measured tip on the path lags
+        along it: the drives lag together, and no single one is to blame."""
         inv = self.solver.a_inverse(pose.reference.tip_mm)
         if inv is None or pose.tip_mm is None:
             return None
@@ -502,7 +524,8 @@ class MeasuredTip:
         on_path = path_residual(path, pose.tip_mm, pose.q, None, inv)
         rest = [path_residual(path, pose.tip_mm, pose.q, j, inv) for j in range(3)]
         j = min(range(3), key=rest.__getitem__)
-        if not (rest[j] <= 0.5 * self.deviation_limit_mm and rest[j] < on_path):
+        if not (rest[j] <= 0.5 * self.deviation_limit_mm and rest[j] <= 0.25 * on_path
+                and on_path > 10.0 * TIP_TOLERANCE_MM):
             return None
         return j
 
