@@ -85,6 +85,28 @@ def _ids(applied: list[str]) -> dict[str, tuple[int, int]]:
     return out
 
 
+def _starved(fault: dict) -> bool:
+    """A stop that a run at normal priority meets when other jobs on the machine run at
+    real-time priority: stale feedback, overruns, or the drives' heartbeat consumer
+    (EMCY 0x8130) missing the master's heartbeat."""
+    kind = fault.get("kind")
+    return kind in ("drive_feedback_stale", "overruns") or (
+        kind == "drive_emcy" and "0x8130" in fault.get("detail", ""))
+
+
+def _run_without_permission(tmp_path: Path, *args: str) -> tuple[Path, subprocess.CompletedProcess]:
+    """The run without CAP_SYS_NICE and CAP_IPC_LOCK; made again (up to three times) when
+    it was starved into a stop, a timing figure and not the settings under test."""
+    for attempt in (1, 2, 3):
+        out = tmp_path / f"run{attempt}"
+        done = subprocess.run(DROP_CAPS + _run_cmd(out, *args), capture_output=True, text=True,
+                              timeout=120)
+        fault = (summary(out).get("first_fault") or {}) if (out / "summary.json").exists() else {}
+        if not (done.returncode == 4 and _starved(fault)):
+            break
+    return out, done
+
+
 def _realtime_lines(stderr: str) -> list[str]:
     return [line for line in stderr.splitlines() if "real-time:" in line]
 
@@ -113,9 +135,10 @@ def test_auto_puts_every_thread_and_process_of_the_cycle_under_fifo(tmp_path):
         "loop thread": 80, "drive simulator thread": 79, "recorder writer": 40}
     # the writer is the run's child: a pid of that process, not of another one
     assert writer_pid != proc.pid
-    # the loop and the simulator's thread share one CPU, the highest this process may use
-    cpu = str(max(os.sched_getaffinity(0)))
+    # the loop and the simulator's thread share one CPU, one this process may use
+    cpu = cpus["loop thread"]
     assert cpus == {"loop thread": cpu, "drive simulator thread": cpu}
+    assert cpu.isdigit() and int(cpu) in os.sched_getaffinity(0)
     assert f"loop thread (tid {ids['loop thread'][0]}): CPU affinity [{cpu}]" in start["realtime_applied"]
     assert "memory locked (mlockall)" in start["realtime_applied"]
     s = summary(out)
@@ -143,9 +166,7 @@ def test_configured_priorities_are_the_ones_applied(tmp_path):
 
 @needs_setpriv
 def test_auto_without_permission_is_one_note_line_and_the_run_completes(tmp_path):
-    out = tmp_path / "run"
-    done = subprocess.run(DROP_CAPS + _run_cmd(out, "--duration", "1.5"), capture_output=True,
-                          text=True, timeout=120)
+    out, done = _run_without_permission(tmp_path, "--duration", "1.5")
     assert done.returncode == 0, done.stderr
     lines = _realtime_lines(done.stderr)
     assert len(lines) == 1, done.stderr
@@ -183,9 +204,7 @@ def test_simulator_on_loop_cpu_false_leaves_the_threads_unpinned(tmp_path):
 @needs_setpriv
 def test_true_without_permission_lists_each_failure_as_a_problem(tmp_path):
     cfg = write_config(tmp_path / "c.yaml", lambda d: d["loop"]["realtime"].update(enabled=True))
-    out = tmp_path / "run"
-    done = subprocess.run(DROP_CAPS + _run_cmd(out, "--duration", "1", "--config", str(cfg)),
-                          capture_output=True, text=True, timeout=120)
+    out, done = _run_without_permission(tmp_path, "--duration", "1", "--config", str(cfg))
     assert done.returncode == 0, done.stderr
     s = summary(out)
     assert s["realtime_mode"] == "true" and s["realtime_not_permitted"] == []

@@ -194,16 +194,20 @@ def apply_realtime(rt: RealtimeConfig, *, recorder_pid: int | None = None,
 def _pin(rt: RealtimeConfig, scheduled: Sequence[Target]) -> tuple[list[str], list[Failure]]:
     """CPU affinity: the loop's thread on ``cpu_affinity``; with the in-process simulator
     (``simulator_on_loop_cpu``, both threads under SCHED_FIFO) the loop and the simulator's
-    thread on one CPU, the highest of ``cpu_affinity`` or of the CPUs this process may use.
-    The two threads share the GIL, so a second CPU gives them no parallelism, only a second
-    CPU's stalls: on one CPU a stall holds up both (the loop then overruns once) instead of
-    the simulator alone (its feedback then goes stale while the loop goes on).  Without
-    SCHED_FIFO they are left where the kernel's balancer puts them."""
+    thread on one CPU: the one the loop's thread runs on once it is under SCHED_FIFO (where
+    the kernel's real-time balancer put it, so that runs started side by side spread out),
+    if ``cpu_affinity`` allows it, else the lowest of ``cpu_affinity``.  The two threads
+    share the GIL, so a second CPU gives them no parallelism, only a second CPU's stalls: on
+    one CPU a stall holds up both (the loop then overruns once) instead of the simulator
+    alone (its feedback then goes stale while the loop goes on).  Without SCHED_FIFO they
+    are left where the kernel's balancer puts them."""
     loop = Target("loop thread", f"tid {threading.get_native_id()}", 0, rt.fifo_priority)
     fifo_loop = any(t.tid == 0 for t in scheduled)
     shared = [t for t in scheduled if t.role == SIMULATOR_ROLE]
     if rt.simulator_on_loop_cpu and fifo_loop and shared:
-        cpu = max(rt.cpu_affinity or os.sched_getaffinity(0))
+        allowed = set(rt.cpu_affinity or os.sched_getaffinity(0))
+        cpu = _current_cpu()
+        cpu = cpu if cpu in allowed else min(allowed)
         pins = [(t, {cpu}) for t in (loop, *shared)]
     elif rt.cpu_affinity:
         pins = [(loop, set(rt.cpu_affinity))]
@@ -253,6 +257,13 @@ def _set_fifo(target: Target) -> Failure | None:
     except (OSError, AttributeError) as exc:
         return Failure(setting, target.role, _reason(exc), False)
     return None
+
+
+def _current_cpu() -> int | None:
+    """The CPU the calling thread runs on (sched_getcpu), or None if it cannot be told."""
+    libc = _libc()
+    cpu = libc.sched_getcpu() if libc is not None else -1
+    return cpu if cpu >= 0 else None
 
 
 def _libc():
