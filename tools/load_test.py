@@ -317,7 +317,9 @@ def _ended(r: dict) -> str:
         return f"no result ({r['run_error']})"
     fault = r.get("first_fault")
     kind = fault.get("kind") if isinstance(fault, dict) else fault
-    return f"{r.get('outcome')} ({r.get('stop_category')}{', ' + str(kind) if kind else ''})"
+    category = r.get("stop_category")
+    detail = f": {kind}" if kind and kind != category else ""
+    return f"{r.get('outcome')} ({category}{detail})"
 
 
 def format_table(r: dict) -> str:
