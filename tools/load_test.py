@@ -280,7 +280,6 @@ def _commit() -> str | None:
 
 def load_test(plan: Plan) -> dict:
     """Measure and return every figure (JSON-ready); stops all it started on every way out."""
-    plan.out.mkdir(parents=True, exist_ok=True)
     result: dict = {"rate_hz": plan.rate_hz, "duration_s": plan.duration_s, "hogs": plan.hogs,
                     "loadavg_1min_at_start": round(os.getloadavg()[0], 2), "commit": _commit(),
                     "date_utc": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M"),
@@ -393,7 +392,12 @@ def make_plan(args: argparse.Namespace) -> Plan:
         raise UsageError(str(exc)) from None
     if args.out is not None and args.out.exists():
         raise UsageError(f"--out: {args.out} exists; expected a new directory")
-    out = args.out or Path(tempfile.mkdtemp(prefix="athena-load-"))
+    try:
+        out = args.out or Path(tempfile.mkdtemp(prefix="athena-load-"))
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"--out: cannot create {args.out or 'a temporary directory'}: "
+                         f"{exc.strerror or exc}") from None
     rt = cfg.loop.realtime
     permitted = rt.enabled and _fifo_permitted(rt.fifo_priority)
     return Plan(args.rate_hz, args.duration, args.hogs, args.config, out,

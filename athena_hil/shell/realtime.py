@@ -105,6 +105,12 @@ def _joined(words: Sequence[str]) -> str:
     return words[0] if len(words) == 1 else f"{', '.join(words[:-1])} and {words[-1]}"
 
 
+class _Made(NamedTuple):
+    """The settings of one kind that were made and those that failed."""
+    applied: list[str]
+    failures: list[Failure]
+
+
 class _Saved(NamedTuple):
     """The calling thread's scheduling before :func:`apply_realtime`."""
     policy: int
@@ -171,9 +177,9 @@ def apply_realtime(rt: RealtimeConfig, *, recorder_pid: int | None = None,
             scheduled.append(target)
         else:
             failures.append(failure)
-    pinned, pin_failures = _pin(rt, scheduled)
-    applied += pinned
-    failures += pin_failures
+    pinned = _pin(rt, scheduled)
+    applied += pinned.applied
+    failures += pinned.failures
     memory_locked = False
     if rt.lock_memory:
         failure = _lock_memory()
@@ -191,7 +197,7 @@ def apply_realtime(rt: RealtimeConfig, *, recorder_pid: int | None = None,
     return RealtimeSession(report, saved, memory_locked, rt.freeze_gc)
 
 
-def _pin(rt: RealtimeConfig, scheduled: Sequence[Target]) -> tuple[list[str], list[Failure]]:
+def _pin(rt: RealtimeConfig, scheduled: Sequence[Target]) -> _Made:
     """CPU affinity: the loop's thread on ``cpu_affinity``; with the in-process simulator
     (``simulator_on_loop_cpu``, both threads under SCHED_FIFO) the loop and the simulator's
     thread on one CPU: the one the loop's thread runs on once it is under SCHED_FIFO (where
@@ -212,7 +218,7 @@ def _pin(rt: RealtimeConfig, scheduled: Sequence[Target]) -> tuple[list[str], li
     elif rt.cpu_affinity:
         pins = [(loop, set(rt.cpu_affinity))]
     else:
-        return [], []
+        return _Made([], [])
     applied: list[str] = []
     failures: list[Failure] = []
     for target, cpus in pins:
@@ -222,7 +228,7 @@ def _pin(rt: RealtimeConfig, scheduled: Sequence[Target]) -> tuple[list[str], li
             applied.append(setting)
         except (OSError, ValueError) as exc:
             failures.append(Failure(setting, "CPU affinity", _reason(exc), False))
-    return applied, failures
+    return _Made(applied, failures)
 
 
 def cycle_targets(rt: RealtimeConfig, recorder_pid: int | None = None,
