@@ -91,25 +91,22 @@ def test_can_log_shows_the_whole_sequence_and_the_setpoints(paper_run):
                  if m.arbitration_id == 0x200 + n]
         first = [words.index(w) for w in (0x06, 0x07, 0x0F)]
         assert first == sorted(first)
-    # The cyclic phase: per SYNC exactly one RPDO1 per drive, whose targets are the
-    # trajectory's joint setpoints in counts.
+    # The cyclic phase: before each SYNC of the loop exactly one RPDO1 per drive, whose
+    # targets are the trajectory's joint setpoints in counts, cycle by cycle.  The bring-up
+    # before the loop and the confirmed disable after it send SYNCs of their own.
     traj = rows(paper_run / "trajectory.csv")
     scales = axis_scales(CFG)
+    keys = ("q1_mm", "q2_mm", "q3_rad", "q4_rad")
     syncs = [i for i, m in enumerate(msgs) if m.arbitration_id == 0x080]
-    cyclic = syncs[-len(traj) - 1:]   # the loop's SYNCs (+ the stop's own SYNC at the end)
-    for a, b in zip(cyclic[:-1], cyclic[1:], strict=True):
+    blocks = []       # per SYNC: {node: target counts} of the RPDO1s written before it
+    for a, b in zip([-1, *syncs[:-1]], syncs, strict=True):
         rpdos = [m for m in msgs[a + 1:b] if 0x200 < m.arbitration_id < 0x280]
-        assert sorted(m.arbitration_id for m in rpdos) == [0x200 + n for n in nodes]
-    first_cycle = msgs[cyclic[0] - 4:cyclic[0]]
-    for m, sc, key in zip(first_cycle, scales, ("q1_mm", "q2_mm", "q3_rad", "q4_rad"), strict=True):
-        _, counts = struct.unpack_from("<Hi", m.data)
-        assert counts == sc.to_counts(float(traj[0][key]))
-    mid = len(traj) // 2
-    block = [m for m in msgs[cyclic[mid] + 1:cyclic[mid + 1]] if 0x200 < m.arbitration_id < 0x280]
-    for m, sc, key in zip(sorted(block, key=lambda m: m.arbitration_id), scales,
-                          ("q1_mm", "q2_mm", "q3_rad", "q4_rad"), strict=True):
-        _, counts = struct.unpack_from("<Hi", m.data)
-        assert counts == sc.to_counts(float(traj[mid + 1][key]))
+        blocks.append({m.arbitration_id - 0x200: struct.unpack_from("<Hi", m.data)[1] for m in rpdos}
+                      if len(rpdos) == len(nodes) else None)
+    wanted = [{n: sc.to_counts(float(r[k])) for n, sc, k in zip(nodes, scales, keys, strict=True)}
+              for r in traj]
+    starts = [i for i in range(len(blocks) - len(wanted) + 1) if blocks[i:i + len(wanted)] == wanted]
+    assert starts, "the trajectory's setpoints are not the RPDO1s of consecutive SYNCs"
 
 
 def test_joint_columns_are_the_ikm_of_the_tip_columns(paper_run):
