@@ -193,14 +193,19 @@ def test_after_a_quick_stop_the_rows_show_the_drives_to_standstill(emcy_run):
     assert np.allclose(KIN.ik(s["final_commanded_tip_mm"]), held[:3], atol=1e-9)
 
 
-def test_a_refused_frame_records_sent_0(tmp_path):
+def test_a_refused_frame_records_sent_0_and_is_no_lag(tmp_path):
+    """A cycle whose frames the bus refused sent nothing: its row says so, and the drives,
+    holding the setpoint before it, are compared with that one (no false lag at 9 mm/s)."""
+    scen = write_scenario(tmp_path / "cruise.yaml", [(0.1, (0.0, 0.0, 0.9))], duration_s=2.0)
     out = tmp_path / "run"
-    assert run_sim(out, "--fault", "send_error@1") == 4
+    assert run_sim(out, "--scenario", str(scen), "--fault", "send_error@1") == 4
     traj = rows(out / "trajectory.csv")
     s = summary(out)
     refused = [r for r in traj if r["state"] == "RUNNING" and r["sent"] == "0"]
     assert [int(r["tick"]) for r in refused] == [round(1.0 / T_S) + 1]
     assert sum(r["sent"] == "1" for r in traj) == s["drive_counters"]["setpoints_sent"]
+    assert s["first_fault"]["kind"] == "drive_send_error" and traj[-1]["state"] == "STOPPED"
+    assert max(float(r["tip_deviation_mm"]) for r in traj) < WD.tip_deviation_mm
 
 
 # --------------------------------------------------------------------------- the parts

@@ -210,7 +210,9 @@ class ControlLoop:
         # A setpoint went out only if the drives' writer says its frames did (a refused frame
         # costs the cycle its SYNC, and nothing is raised).
         went = self.drives.counters["setpoints_sent"]
-        sent = sent and went > self.result.drive_setpoints_sent
+        if sent and went == self.result.drive_setpoints_sent:
+            sent = False
+            self.watchdog.setpoint_not_sent(k)     # the drives hold the one before
         self.result.drive_setpoints_sent = went
         s = self._sample
         rec = self.recorder.queue

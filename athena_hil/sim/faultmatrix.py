@@ -457,7 +457,8 @@ def check_controlled_stop(ctx: Context, run: RunRecord, row: MatrixRow, event_ki
         fails.append(f"last state {states[-1]}, expected STOPPED")
     if not run.summary["stop_reason"].startswith(event_kind):
         fails.append(f"stop reason {run.summary['stop_reason']!r}, expected {event_kind}")
-    if not all(r["sent"] == "1" for r in run.traj):
+    # sent is 0 only for a cycle whose frames the bus refused
+    if sum(r["sent"] != "1" for r in run.traj) > run.summary["drive_counters"].get("send_errors", 0):
         fails.append("a setpoint was not sent")
     k_ev = round(ev["time_s"] / ctx.t_s)
     last = last_moving_index(run, k_ev)
@@ -525,12 +526,18 @@ def _stale_bound(ctx: Context) -> float:
     return (3 * feedback_divisor(ctx.cfg) + 2) * ctx.t_s
 
 
-def _following_bound(ctx: Context) -> float:
-    # window / joint speed, plus the two ticks of feedback and poll
+def _lag_bound(ctx: Context) -> float:
+    """A moving joint that stops following: its measured tip leaves watchdog.tip_deviation_mm
+    after that much of its motion at the tip, seen within the reaction time (docs/safety.md 3.6)."""
+    import numpy as np
+
+    from athena_hil.core.watchdog.measured import reaction_ticks
+
     k = _moving_joint(ctx)
     rows = -ctx.kin.jacobian(ctx.x0)
     dq = abs(sum(rows[k][i] * ctx.v_top * d for i, d in enumerate((0.0, 0.0, 1.0))))
-    return ctx.cfg.drives.following_error_window[k] / dq + 3 * ctx.t_s
+    tip_rate = float(np.linalg.norm(np.linalg.inv(rows)[:, k])) * dq
+    return ctx.cfg.watchdog.tip_deviation_mm / tip_rate + (reaction_ticks(ctx.cfg) + 1) * ctx.t_s
 
 
 def _hb_bound(ctx: Context) -> float:
@@ -558,11 +565,13 @@ def drive_cases() -> list[Case]:
                           "TPDOs 5 SYNCs late: FEEDBACK_STALE within 3 feedback periods; quick stop",
                           "drive_feedback_stale", _stale_bound),
         _drive_fault_case(f"following_error@{FAULT_S:g}:NODE", "following_error",
-                          "stalled motor of a moving joint: FOLLOWING_ERROR within window/|dq|; quick stop",
-                          "drive_following_error", _following_bound, moving_node=True),
+                          "stalled motor of a moving joint: its measured tip off the commanded one "
+                          "(drive_not_following); the others stop on the path; quick stop",
+                          "drive_not_following", _lag_bound, moving_node=True),
         _drive_fault_case(f"rpdo_drop@{FAULT_S:g}:NODE", "rpdo_lost",
-                          "a moving joint's drive ignores RPDOs: FOLLOWING_ERROR (master check); quick stop",
-                          "drive_following_error", _following_bound, moving_node=True),
+                          "a moving joint's drive ignores RPDOs: its measured tip off the commanded one "
+                          "(drive_not_following); the others stop on the path; quick stop",
+                          "drive_not_following", _lag_bound, moving_node=True),
         _drive_fault_case(f"position_limit@{FAULT_S:g}:1", "drive_position_limit",
                           "drive's own position limit (EMCY 0x8612): FAULT within 2 ticks; quick stop",
                           "drive_emcy", two),

@@ -385,6 +385,10 @@ class Watchdog:
         """The drives hold ``setpoint`` from its tick on (the reference of later feedback)."""
         self.measured.hold(setpoint)
 
+    def setpoint_not_sent(self, tick: int) -> None:
+        """The setpoint of ``tick`` did not reach the drives (its frames were refused)."""
+        self.measured.history.not_sent(tick)
+
     def observe_feedback(self, tick: int, feedback: Sequence[AxisFeedback]) -> MeasuredPose | None:
         """The drives' feedback as the loop read it at ``tick``: its measured tip is checked
         against the commanded one (docs/watchdog.md); returns the latest measured pose."""

@@ -199,6 +199,14 @@ class SetpointHistory:
             held.pop()
         held.append(setpoint)
 
+    def not_sent(self, tick: int) -> None:
+        """The setpoint of ``tick`` never reached the drives (its frames were refused): they
+        still hold the one before."""
+        held = self._held
+        if len(held) >= 2 and held[-1].tick == tick:
+            before = held[-2]
+            held[-1] = HeldSetpoint(tick, before.q, before.tip_mm)
+
     @property
     def last(self) -> HeldSetpoint | None:
         return self._held[-1] if self._held else None
