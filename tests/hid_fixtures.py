@@ -1,8 +1,8 @@
 """In-memory HID transport for a 3Dconnexion space mouse: re-exported from ``athena_hil.sim.hid``.
 
-THE ONE PERMITTED MOCK (a real USB space mouse cannot exist on the CI machine);
+The one stand-in (a real USB space mouse cannot exist on the CI machine);
 it moved into the package so that ``athena-hil run --sim --input sim-spacemouse``
-and the fault matrix can use it too.  See ``athena_hil/hid_sim.py``.
+and the fault matrix can use it too.  See ``athena_hil/sim/hid.py``.
 """
 
 from athena_hil.sim.hid import (  # noqa: F401  (re-exports for the tests)

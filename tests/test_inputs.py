@@ -412,7 +412,7 @@ def test_empty_missing_and_binary_replay_files(tmp_path):
 
 
 def test_truncated_last_line_of_a_killed_run_is_dropped(tmp_path):
-    """Issue 7: a SIGKILLed run is readable up to its last whole row (the recorder
+    """A SIGKILLed run is readable up to its last whole row (the recorder
     writes whole lines, so only a line without its newline can be cut short)."""
     run = _write_run(tmp_path, [GOOD])
     with (run / "trajectory.csv").open("a") as f:

@@ -364,7 +364,7 @@ def test_unreachable_e3_only():
 
 
 def test_unreachable_e2_low_only():
-    # rho2 < l4 needs l3 > l1 to pass the h condition (with the seed's geometry h fails first).
+    # rho2 < l4 needs l3 > l1 to pass the h condition (with the paper's geometry h fails first).
     kin = kin_for(l3_mm=250.0)
     tip = np.array([67.5, math.sqrt(80.0 ** 2 - 67.5 ** 2), 0.0])   # l_ins = 80: rho2 = 30 < l4
     m = _only(kin, tip, "E2_low")
@@ -383,7 +383,7 @@ def test_unreachable_l_ins_min_only():
 
 
 def test_unreachable_l_ins_max_only():
-    # With l0 = 200 the platform stays reachable as P passes the RCM (seed geometry: E2 fails too).
+    # With l0 = 200 the platform stays reachable as P passes the RCM (the paper's geometry: E2 fails too).
     kin = kin_for(l0_mm=200.0)
     for tip in ([G.L_mm, 0.0, 0.0], [G.L_mm + 1.0, 0.0, 0.0]):
         m = _only(kin, np.array(tip), "l_ins_max")

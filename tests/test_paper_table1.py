@@ -1,4 +1,4 @@
-"""The seed's case study (Table 1): displacements, and the Done-when check of issue 3.
+"""The paper's case study (Table 1): displacements, and the end-tip check.
 
 ``tools/paper_figures.py`` writes the trajectory; a deliberately separate, simple
 implementation of the same rules in this file (jerk found by bisection on the
@@ -148,7 +148,7 @@ def test_independent_implementation_reproduces_the_trajectory(trajectory):
     pos, vel = independent_tip(cfg, load_scenario("paper-table1"))
     tip = np.stack([c["x_mm"], c["y_mm"], c["z_mm"]], axis=1)
     v = np.stack([c["vx_mm_s"], c["vy_mm_s"], c["vz_mm_s"]], axis=1)
-    assert np.abs(tip[-1] - pos[-1]).max() < 0.01          # the Done-when criterion
+    assert np.abs(tip[-1] - pos[-1]).max() < 0.01          # the end tip within 0.01 mm
     assert np.abs(tip - pos).max() < 1e-6                  # in fact the whole path
     # The sub-step trapezoid is exact for linear a except in the sub-step holding a kink
     # (error <= jerk * h^2 / 8 per kink, h = t_s / SUB): about 1e-6 mm/s here.
@@ -188,7 +188,7 @@ def test_joint_columns_are_the_ikm_of_the_tip_columns(trajectory):
     assert np.allclose(ddq, -(np.einsum("nij,nj->ni", A_dot, v) + np.einsum("nij,nj->ni", A, a)),
                        rtol=1e-7, atol=1e-9)
     assert np.allclose(c["det_A"], kin.det_a(tip), rtol=1e-12)
-    assert np.all(c["det_A"] < 0)                 # singularity-free, sign constant (seed Section 4)
+    assert np.all(c["det_A"] < 0)                 # singularity-free, sign constant (the paper's Section 4)
 
 
 def test_figures_are_written(tmp_path):

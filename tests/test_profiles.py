@@ -1,5 +1,5 @@
 """Shipped configuration profiles: they validate, and the low-latency one (mouse read every
-cycle) keeps the smoothing guarantees and beats the seed's input delay on a stepped run."""
+cycle) keeps the smoothing guarantees and beats the paper's input delay on a stepped run."""
 
 from __future__ import annotations
 
@@ -23,20 +23,20 @@ def test_there_are_profiles():
 @pytest.mark.parametrize("path", PROFILES, ids=lambda p: p.name)
 def test_profile_validates(path):
     cfg = C.load_config(path)
-    assert cfg.timing.accel_time_s > cfg.timing.input_period_s     # seed Note 1
+    assert cfg.timing.accel_time_s > cfg.timing.input_period_s     # the paper's Note 1
 
 
-def test_low_latency_reads_the_mouse_every_cycle_and_keeps_the_rest_of_the_seed():
-    seed = C.load_config(C.DEFAULT_CONFIG_PATH)
+def test_low_latency_reads_the_mouse_every_cycle_and_keeps_the_rest_of_the_default():
+    default = C.load_config(C.DEFAULT_CONFIG_PATH)
     low = C.load_config(LOW_LATENCY)
     assert low.timing.ticks_per_input == 1
-    assert low.timing.input_period_s == low.timing.setpoint_period_s == seed.timing.setpoint_period_s
-    assert low.timing.accel_time_s == seed.timing.accel_time_s
+    assert low.timing.input_period_s == low.timing.setpoint_period_s == default.timing.setpoint_period_s
+    assert low.timing.accel_time_s == default.timing.accel_time_s
     for section in ("geometry", "command", "limits", "watchdog", "drives"):
-        assert getattr(low, section) == getattr(seed, section), section
+        assert getattr(low, section) == getattr(default, section), section
 
 
-# Input changes 70 ms apart, on the tick grid at every phase of the seed's 100 ms input
+# Input changes 70 ms apart, on the tick grid at every phase of the paper's 100 ms input
 # period: the level changes mid-transition (replans), x and z out and back.
 _D = 0.3, 0.8
 _EVENTS = [(0.07 * (i + 1), d) for i, d in enumerate(
@@ -87,16 +87,16 @@ def test_low_latency_reaches_each_target_exactly_and_does_not_drift(low_latency_
         assert len({r[col] for r in rest}) == 1, col
 
 
-def test_low_latency_input_delay_meets_its_goal_where_the_seed_does_not(low_latency_run, tmp_path):
+def test_low_latency_input_delay_meets_its_goal_where_the_default_does_not(low_latency_run, tmp_path):
     low = analyse_run(low_latency_run).as_dict()
     t_s = C.load_config(LOW_LATENCY).timing.setpoint_period_s
     goal_ms = (2 * t_s + 0.001) * 1e3
     assert low["input_changes"] == len(_EVENTS)
     assert low["input_delay_ms"]["p99"] <= goal_ms
-    # The same changes with the seed's T_S = 100 ms wait for its next sample; a sample sees
+    # The same changes with the paper's T_S = 100 ms wait for its next sample; a sample sees
     # the newest change since the previous one.  Expected delays from the script alone:
-    seed_cfg = C.load_config(C.DEFAULT_CONFIG_PATH)
-    u, t_s = seed_cfg.timing.ticks_per_input, seed_cfg.timing.setpoint_period_s
+    default_cfg = C.load_config(C.DEFAULT_CONFIG_PATH)
+    u, t_s = default_cfg.timing.ticks_per_input, default_cfg.timing.setpoint_period_s
     change_ticks = [round(t / t_s) for t, _ in _EVENTS]
     expected = []
     for sample in range(0, round(_DURATION_S / t_s) + 1, u):

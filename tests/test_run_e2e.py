@@ -51,7 +51,7 @@ def _decode(path: Path):
 def test_bare_run_reproduces_table1_end_to_end(paper_run):
     s = summary(paper_run)
     start, end = s["start_tip_mm"], s["final_commanded_tip_mm"]
-    # The seed's displacements: +3 mm in x, +2 mm in y (Table 1), z as the tool computes.
+    # The paper's displacements: +3 mm in x, +2 mm in y (Table 1), z as the tool computes.
     assert end[0] - start[0] == pytest.approx(3.0, abs=1e-6)
     assert end[1] - start[1] == pytest.approx(2.0, abs=1e-6)
     assert end[2] - start[2] == pytest.approx(4.502607, abs=1e-5)
@@ -73,7 +73,7 @@ def test_bare_run_reproduces_table1_end_to_end(paper_run):
     assert list(traj[0])[:len(TRAJECTORY.columns)] == list(TRAJECTORY.columns)
     assert len(traj) == s["cycles"]
     det = column(traj, "det_A")
-    assert all(d < 0 for d in det)  # sgn(det A) constant along the run (seed Section 4)
+    assert all(d < 0 for d in det)  # sgn(det A) constant along the run (the paper's Section 4)
 
 
 def test_can_log_shows_the_whole_sequence_and_the_setpoints(paper_run):

@@ -1,4 +1,4 @@
-"""ATHENA inverse kinematics (seed Eq. 1-6) as read in ``docs/kinematics.md``.
+"""ATHENA inverse kinematics (the paper's Eq. 1-6) as read in ``docs/kinematics.md``.
 
 Tip X = [x, y, z] mm, RCM at the origin.  The chain is
 Eq. (2) P = k X with k = 1 - L/l_ins (= -sigma), Eq. (3) rho(P), and the closed

@@ -1,4 +1,4 @@
-"""The fault matrix: every fault kind run in simulation, its reaction checked (issue 7).
+"""The fault matrix: every fault kind run in simulation, its reaction checked.
 
 Each row is one ``athena-hil run --sim`` (stepped clock, in-process through
 :func:`athena_hil.cli.main`, its own run directory) or, for SIGINT/SIGTERM, a
@@ -912,7 +912,7 @@ def case_det_flip() -> Case:
 
 def singularity_approach(kin, tip_mm, q3_row_length_mm: float):
     """A full-deflection direction along the axis that lowers |det A| fastest at ``tip_mm``,
-    and det_warn/det_stop moved up to just below the normalised |det A| there (the seed's
+    and det_warn/det_stop moved up to just below the normalised |det A| there (the paper's
     neighbourhood is far from any singularity, so the thresholds come to it instead)."""
     h = 1.0
     grad = [(abs(kin.det_a([*tip_mm[:i], tip_mm[i] + h, *tip_mm[i + 1:]]))

@@ -1,6 +1,6 @@
 """A simulated 3Dconnexion space mouse: an in-memory HID transport under pyspacemouse's real parser.
 
-THE ONE PERMITTED MOCK of the input side: a real USB space mouse cannot exist
+The stand-in of the input side: a real USB space mouse cannot exist
 on the CI machine, so :class:`FakeHIDDevice` stands in for the
 ``easyhid.HIDDevice`` that pyspacemouse's ``SpaceMouseDevice`` reads from.
 Everything above the USB transport is real: the reports are the bytes a real

@@ -2,7 +2,7 @@
 # Every change is on the 10 ms tick grid (a scripted change off the grid applies at its
 # nearest tick, see athena_hil/scenario.py, so d_I against the script would be shifted
 # by up to half a tick); changes come every 0.23 s, so they fall at every phase of the
-# seed's 100 ms input period.  Each axis goes out and back: the tip stays near X0.
+# paper's 100 ms input period.  Each axis goes out and back: the tip stays near X0.
 name: input-steps
 description: "86 deflection changes every 0.23 s (x, y, z out and back at v1 and v2), for the input delay"
 duration_s: 20.0

@@ -1,8 +1,8 @@
-# Seed paper, Section 4, Table 1: the eight stages as scripted space-mouse deflections.
+# The paper, Section 4, Table 1: the eight stages as scripted space-mouse deflections.
 # Mapping (Definition 1, robot.yaml command): 0.3 -> v1 = 5 mm/s, 0.8 -> v2 = 10 mm/s.
 # Both sit mid-band, far from the breakpoints 0.1 / 0.6, so hysteresis does not change them.
 name: paper-table1
-description: "Seed Table 1: x at v1 for 0.6 s, y at v1 for 0.4 s, z at v1 then v2 (stage 7 arrives mid-transition)"
+description: "The paper's Table 1: x at v1 for 0.6 s, y at v1 for 0.4 s, z at v1 then v2 (stage 7 arrives mid-transition)"
 duration_s: 3.0
 initial_tip_mm: [200.0, 150.0, -100.0]   # X0
 events:
