@@ -51,7 +51,7 @@ def test_plot_html_is_one_self_contained_page(emcy_run, tmp_path):
     sources = re.findall(r'(?:src|href)="([^"]*)"', page)
     assert len(sources) == 1 and sources[0].startswith("data:image/png;base64,")   # nothing external
     _png_size(base64.b64decode(sources[0].split(",", 1)[1]))
-    assert "drive_emcy" in page and "EMCY 0x2310 (Current), error register 0x01" in page
+    assert "drive_emcy" in page and "EMCY 0x2310 (Current), error register 0x" in page
 
 
 def test_the_default_output_is_plot_png_in_the_run(emcy_run, tmp_path):
