@@ -1,4 +1,4 @@
-"""Property tests of the whole system in simulation (issue 7, item 3).
+"""Property tests of the whole system in simulation.
 
 Each example is a real ``athena-hil run --sim --fast`` (the stepped clock, the virtual CAN
 bus, the simulated CiA 402 drives, the recorder process) driven by a random scenario of

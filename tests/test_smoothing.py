@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 
 from athena_hil.config import load_config
 from athena_hil.core.smoothing import (
+    SETTLE_JERK_FACTOR,
     STRETCH_JERK_FACTOR,
     AxisSmoother,
     AxisState,
@@ -63,9 +64,8 @@ def test_eq7_time_parameters(dv, a_max):
 @pytest.mark.parametrize("v0, a0, v1, a_max", [
     (1.75, 30.0, 7.0, 30.0),        # accelerating toward a higher target, a0 at the old hold
     (1.0, 10.0, 12.0, 60.0),
-    (2.0, -15.0, 10.0, 60.0),       # a0 against the direction of dv
     (-1.0, -20.0, -12.0, 60.0),     # mirrored: negative dv, negative a0
-    (3.0, 25.0, -6.0, 60.0),        # negative dv with positive a0
+    (9.0, -10.0, -2.0, 60.0),       # braking, then a target beyond zero
 ])
 def test_eq8_time_parameters(v0, a0, v1, a_max):
     plan = plan_transition(v0, a0, v1, a_max, N_DT, T_S)
@@ -78,6 +78,42 @@ def test_eq8_time_parameters(v0, a0, v1, a_max):
     # Same jerk magnitude on both ramps (what Eq. 8 implies).
     assert abs(plan.peak_a - a0) == pytest.approx(plan.jerk * plan.t_ramp_up_s, abs=1e-9)
     assert a_max == pytest.approx(plan.jerk * plan.t_ramp_down_s)
+
+
+@pytest.mark.parametrize("v0, a0, v1, a_max", [
+    (2.0, -15.0, 10.0, 60.0),       # braking, then a target above: reverses the change
+    (3.0, 25.0, -6.0, 60.0),        # accelerating, then a target below
+    (8.99, 54.7, 9.992, 60.0),      # the watchdog's rescale just below the running target
+])
+def test_a_change_that_would_turn_v_around_settles_first(v0, a0, v1, a_max):
+    """One trapezoid over dt from these states would carry v past the target and back (or the
+    other way first): the plan ramps a0 to 0 at the settle's jerk, at least
+    SETTLE_JERK_FACTOR * a_lim / dt, and then goes on from that steady velocity; where the
+    ramp alone reaches the target, it is only the ramp.  v never leaves [v0's overshoot,
+    v1]: it passes neither the target nor the settle's end."""
+    plan = plan_transition(v0, a0, v1, a_max, N_DT, T_S)
+    assert plan.kind is PlanKind.SETTLED
+    first = plan.pieces[0]
+    assert first.a == a0 and first.jerk * a0 < 0.0
+    assert abs(first.jerk) >= SETTLE_JERK_FACTOR * a_max / DT * (1 - 1e-12) or \
+        first.t_end_s == pytest.approx(2 * abs(v1 - v0) / abs(a0))     # the ramp alone
+    assert plan.settle_s == pytest.approx(first.t_end_s)
+    settled_v = first.state_after(first.t_end_s).v
+    vs = [plan.state_at(k * T_S).v for k in range(plan.ticks + 1)]
+    lo, hi = min(v0, v1, settled_v), max(v0, v1, settled_v)
+    assert all(lo - 1e-12 <= v <= hi + 1e-12 for v in vs)
+    assert plan.state_at(plan.duration_s) == PlanState(plan.dp_end, v1, 0.0)
+
+
+def test_the_rescale_that_overshot_reaches_its_target_by_the_ramp():
+    """The issue's 12.73 mm/s: at v = 8.99, a = 54.7 (the reversal toward 10) the watchdog
+    asks for 9.992; one trapezoid over dt went up to 12.7.  Now a is ramped out and v
+    arrives at 9.992 exactly, never above."""
+    plan = plan_transition(8.99, 54.7, 9.992, 60.0, N_DT, T_S)
+    assert len([p for p in plan.pieces if p.jerk != 0.0]) == 1
+    assert max(plan.state_at(k * T_S).v for k in range(plan.ticks + 1)) == pytest.approx(9.992)
+    old = 8.99 + 54.7 ** 2 / (2 * 960.0)     # the 4 a_lim/dt jerk of the plans before: 10.55
+    assert old > 10.0
 
 
 def test_eq8_reduces_to_eq7_at_zero_a0():
@@ -197,14 +233,20 @@ def _eq7_jerk(dv, a_max, T):
 
 @pytest.mark.parametrize("v0, v1, a_max", [(-10.0, 10.0, 60.0), (5.0, -5.0, 30.0), (10.0, -5.0, 60.0),
                                            (0.0, 20.0, 60.0)])
-def test_too_much_dv_is_stretched_to_the_shortest_tick_count(v0, v1, a_max):
+def test_too_much_dv_is_the_quickest_trapezoid_at_the_jerk_cap(v0, v1, a_max):
+    """|dv| >= a_max * dt: ramps at the jerk cap STRETCH_JERK_FACTOR * a_max / dt to a_max,
+    the hold that makes dv, ramps back: T = |dv| / a_max + a_max / cap, then held at the
+    target to the next whole tick, where v is the target."""
     plan = plan_transition(v0, 0.0, v1, a_max, N_DT, T_S)
     assert plan.kind == "stretched"
     cap = STRETCH_JERK_FACTOR * a_max / DT
     dv = abs(v1 - v0)
-    assert _eq7_jerk(dv, a_max, plan.ticks * T_S) <= cap * (1 + 1e-9)
-    assert _eq7_jerk(dv, a_max, (plan.ticks - 1) * T_S) > cap
-    assert plan.jerk == pytest.approx(_eq7_jerk(dv, a_max, plan.ticks * T_S))
+    T = dv / a_max + a_max / cap
+    assert plan.jerk == pytest.approx(cap) and abs(plan.peak_a) == a_max
+    assert (plan.t_ramp_up_s, plan.t_ramp_down_s) == pytest.approx((a_max / cap, a_max / cap))
+    assert plan.t_ramp_up_s + plan.t_const_s + plan.t_ramp_down_s == pytest.approx(T)
+    assert plan.ticks == math.ceil(T / T_S - 1e-9) and plan.ticks * T_S >= T
+    assert plan.state_at(T)[1:] == pytest.approx((v1, 0.0)) == plan.state_at(plan.duration_s)[1:]
     samples, plans = run({0: (v0, a_max), 40: (v1, a_max)}, 40 + plan.ticks + 5)
     check_invariants(samples, plans)
     assert samples[40 + plan.ticks][1] == v1
@@ -317,7 +359,9 @@ def test_stopping_distance_matches_the_executed_stop(v, a, a_lim):
     ax = AxisSmoother(0.0, N_DT, T_S)
     ax.v, ax.a, ax.target, ax.target_a_max = v, a, v, a_lim     # a state mid-transition
     predicted = ax.stopping_distance()
-    assert predicted == pytest.approx(stopping_distance(v, a, a_lim, N_DT, T_S))
+    # The axis's stop keeps its lag (here 0: quicker than the plain stop where it may be).
+    assert predicted == plan_transition(v, a, 0.0, a_lim, N_DT, T_S, lag=0.0).max_excursion()
+    assert predicted <= stopping_distance(v, a, a_lim, N_DT, T_S) + 1e-12
     p0 = ax.p
     ax.set_target(0.0, 0.0)
     reach = 0.0
@@ -393,12 +437,13 @@ def test_copy_from_continues_exactly_like_the_original(changes, extra_ticks):
 
 def test_plan_key_and_excursion_agree_with_the_plan():
     ax = AxisSmoother(0.0, N_DT, T_S)
-    assert (ax.plan_key, ax.in_transition, ax.plan_excursion()) == (None, False, (0.0, 0.0))
+    assert (ax.plan_key, ax.in_transition, ax.plan_excursion()) == (None, False, (0.0, 0.0, 0.0))
     ax.set_target(5.0, 30.0)
     ax.step()
     plan = ax.plan
     assert ax.in_transition
-    assert ax.plan_excursion() == (plan.dp_end, plan.max_excursion())
+    assert ax.plan_excursion() == (plan.dp_end, *plan.dp_range())
+    assert ax.plan_excursion().max_abs_dp == plan.max_excursion()
     twin = AxisSmoother(0.0, N_DT, T_S)
     twin.set_target(5.0, 30.0)
     assert twin.plan_key == ax.plan_key and twin.plan == plan       # same plan, planned apart
@@ -478,3 +523,134 @@ def test_the_smoother_output_is_the_channels_state():
     assert (out.z_mm, out.vz_mm_s, out.az_mm_s2) == (z.p, z.v, z.a)
     assert (out.q4_rad, out.dq4_rad_s, out.ddq4_rad_s2) == (q4.p, q4.v, q4.a)
     assert (out.x_mm, out.vx_mm_s, out.ax_mm_s2) == (1.0, 0.0, 0.0)
+
+
+# --------------------------------------------------------------------- the lag
+def _lag_left(plan, lag):
+    """v1 * dt / 2 minus the lag ``plan`` leaves (> 0 in the direction of v1: the tip ahead)."""
+    return 0.5 * plan.v_target * DT - (lag + plan.v_target * plan.duration_s - plan.dp_end)
+
+
+@pytest.mark.parametrize("v0, v1, a_max", [(0.0, 5.0, 30.0), (0.0, -10.0, 60.0), (5.0, 10.0, 60.0),
+                                           (10.0, 0.0, 60.0), (-5.0, 0.0, 30.0), (3.0, -3.0, 60.0)])
+def test_a_transition_from_steady_state_with_the_nominal_lag_is_the_papers_own(v0, v1, a_max):
+    """The lag v0 * dt / 2 is what the paper's transitions leave; from it, the plan given the
+    lag is the very plan without one (Eq. 7 or its no-hold form, dt long), and it leaves
+    v1 * dt / 2."""
+    plain = plan_transition(v0, 0.0, v1, a_max, N_DT, T_S)
+    kept = plan_transition(v0, 0.0, v1, a_max, N_DT, T_S, lag=0.5 * v0 * DT)
+    assert kept == plain and plain.kind in (PlanKind.EQ7, PlanKind.NO_HOLD) and plain.ticks == N_DT
+    assert _lag_left(plain, 0.5 * v0 * DT) == pytest.approx(0.0, abs=1e-12)
+
+
+@pytest.mark.parametrize("v0, v1, a_max, lag, kind, left_mm", [
+    (0.0, 10.0, 60.0, -0.5, PlanKind.RETIMED, 0.0),     # a start, the tip 0.5 mm ahead: slower
+    (0.0, 10.0, 60.0, 0.2, PlanKind.RETIMED, 0.0),      # a start, the tip behind: quicker
+    (0.0, 10.0, 60.0, 1.0, PlanKind.RETIMED, None),     # further behind than the quickest start gives
+    (10.0, 0.0, 60.0, 0.95, PlanKind.RETIMED, 0.0),     # a stop, the tip 0.3 mm ahead: quicker
+    (10.0, 0.0, 60.0, 1.55, PlanKind.EQ7, None),        # a stop, the tip behind: never longer than dt
+    (10.0, -10.0, 60.0, 1.25, PlanKind.STRETCHED, None),   # a reversal: the quickest one
+    (10.0, -10.0, 60.0, 2.75, PlanKind.VIA_REST, 0.0),  # a reversal, the tip ahead: via rest
+])
+def test_a_transition_from_steady_state_is_timed_to_keep_the_lag(v0, v1, a_max, lag, kind, left_mm):
+    """From steady v0 with the lag ``lag`` (v0 * dt / 2 is nominal) the plan travels
+    (v0 + v1) T / 2, so its duration T decides the lag it leaves: T is chosen to leave
+    v1 * dt / 2, within its limits; where a limit binds, the tip stays behind, never ahead."""
+    direction = math.copysign(1.0, v1 if v1 != 0.0 else v0)
+    plan = plan_transition(v0, 0.0, v1, a_max, N_DT, T_S, lag=lag)
+    assert plan.kind is kind
+    left = _lag_left(plan, lag)
+    if left_mm is not None:
+        assert left == pytest.approx(left_mm, abs=1e-9)
+    else:
+        assert direction * left < 0.0           # a limit binds: the tip stays behind
+    if v1 == 0.0:
+        assert plan.ticks <= N_DT                # a stop never takes longer than dt
+    vs = [plan.state_at(k * T_S).v for k in range(plan.ticks + 1)]
+    assert min(v0, v1) - 1e-12 <= min(vs) and max(vs) <= max(v0, v1) + 1e-12
+    assert plan.jerk <= STRETCH_JERK_FACTOR * a_max / DT * (1 + 1e-9)
+
+
+def _stepped_positions(ax, v_target, a_max, ticks):
+    s = AxisSmoother(0.0, N_DT, T_S)
+    s.copy_from(ax)
+    s.set_target(v_target, a_max)
+    return [s.step().p - ax.p for _ in range(ticks)]
+
+
+def test_a_target_just_beyond_zero_may_brake_later_than_the_stop_and_is_predicted_so():
+    """An axis stopping (here 7 ticks into the stop from -10 mm/s) and given a target just
+    beyond zero plans Eq. 8 over a fresh dt: it brakes later than the stop it was making and
+    goes 0.07 mm further.  The watchdog therefore counts every axis as far as its own
+    predicted stop goes, not (as for an axis turning away it once did) as its stop now."""
+    from athena_hil.core.kinematics import Kinematics
+    from athena_hil.core.watchdog.boundaries import Boundaries
+    from athena_hil.core.watchdog.stop_predictor import StopPredictor
+
+    ax = AxisSmoother(0.0, N_DT, T_S)
+    for ticks, (v, a_max) in ((10, (-5.0, 30.0)), (12, (-10.0, 60.0)), (7, (0.0, 60.0))):
+        ax.set_target(v, a_max)
+        for _ in range(ticks):
+            ax.step()
+    stop = _stepped_positions(ax, 0.0, 60.0, 4 * N_DT)
+    turning = _stepped_positions(ax, 0.516, 60.0, 4 * N_DT)
+    assert min(turning) < min(stop) - 0.05
+    cfg = load_config()
+    predictor = StopPredictor(Boundaries(cfg, Kinematics.from_config(cfg), far_mm=10.0, reach_mm=5.0),
+                              N_DT, T_S)
+    assert predictor.extent(0, ax, 0.516, 60.0).lo <= min(turning) + 1e-9
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from([(0.0, 30.0), (5.0, 30.0), (-5.0, 30.0), (10.0, 60.0),
+                                           (-10.0, 60.0), (0.3, 60.0), (-0.3, 60.0)]),
+                          st.integers(1, 40)), min_size=1, max_size=8))
+def test_the_stop_prediction_contains_every_stop_the_smoother_makes(schedule):
+    """The watchdog's stop prediction (``StopPredictor.extent``: one tick at the target, then
+    the stop), tick after tick of a random schedule, ends where stepping the smoother ends
+    and contains every position of that stop, a stop that reverses (one that starts while
+    the axis still brakes hard) included: the extent is the plan's least and largest
+    displacement (``AxisSmoother.plan_excursion``)."""
+    from athena_hil.core.kinematics import Kinematics
+    from athena_hil.core.watchdog.boundaries import Boundaries
+    from athena_hil.core.watchdog.stop_predictor import StopPredictor
+
+    cfg = load_config()
+    predictor = StopPredictor(Boundaries(cfg, Kinematics.from_config(cfg), far_mm=10.0, reach_mm=5.0),
+                              N_DT, T_S)
+    axis = AxisSmoother(200.0, N_DT, T_S)
+    a_last = 0.0
+    for (v, a_max), ticks in schedule:
+        a = a_max if v != 0.0 else a_last
+        a_last = a
+        for _ in range(ticks):
+            ext = predictor.extent(0, axis, v, a)
+            s = AxisSmoother(0.0, N_DT, T_S)
+            s.copy_from(axis)
+            s.set_target(v, a)
+            path = [s.step().p]
+            s.set_target(0.0, a)
+            while not s.at_rest:
+                path.append(s.step().p)
+            assert ext.end == pytest.approx(s.p - axis.p, abs=1e-9)
+            assert ext.lo <= min(path) - axis.p + 1e-9 and ext.hi >= max(path) - axis.p - 1e-9
+            axis.set_target(v, a)
+            axis.step()
+
+
+def test_a_reversing_stop_reports_both_of_its_legs():
+    """A stop that starts while the axis still brakes hard (v 0.2, a -60: even the settle's
+    jerk carries v through zero) moves forward first, then back: plan_excursion gives both
+    the least and the largest displacement."""
+    ax = AxisSmoother(0.0, N_DT, T_S)
+    ax.v, ax.a, ax.target, ax.target_a_max = 0.2, -60.0, -10.0, 60.0
+    ax.set_target(0.0, 60.0)
+    ex = ax.plan_excursion()
+    assert ex.dp_min < 0.0 < ex.dp_max and ex.max_abs_dp == max(-ex.dp_min, ex.dp_max)
+    plan = ax.plan
+    dense = [plan.state_at(i * plan.duration_s / 2000).dp for i in range(2001)]
+    assert max(dense) == pytest.approx(ex.dp_max, rel=1e-3) and min(dense) == pytest.approx(ex.dp_min, rel=1e-6)
+    path = []
+    while not ax.at_rest:
+        path.append(ax.step().p)
+    assert ex.dp_min <= min(path) + 1e-12 and max(path) <= ex.dp_max + 1e-12

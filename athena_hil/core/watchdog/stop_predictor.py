@@ -27,19 +27,21 @@ class StopReach(NamedTuple):
 
 def stop_reach(v_top: float, a_top: float, accel_ticks: int, period_s: float) -> StopReach:
     """Bound of |displacement| of one tick at any target then a stop, over |v| <= v_top,
-    |a| <= a_top (the smoother's planner on a grid, times a safety factor); and the
-    longest stop in ticks."""
+    |a| <= a_top and the lag at either end of the range a plan gives back (the smoother's
+    planner on a grid, times a safety factor); and the longest stop in ticks."""
     worst, ticks = 0.0, 0
     grid = [i / 4.0 for i in range(-4, 5)]
+    lag_span = 2.0 * v_top * accel_ticks * period_s
     for fv in grid:
         for fa in grid:
             v0, a0 = fv * v_top, fa * a_top
             for target in (-v_top, 0.0, v_top):
-                plan = plan_transition(v0, a0, target, a_top, accel_ticks, period_s)
-                dp1, v1, a1 = plan.state_at(period_s)
-                stop = plan_transition(v1, a1, 0.0, a_top, accel_ticks, period_s)
-                worst = max(worst, abs(dp1) + stop.max_excursion())
-                ticks = max(ticks, stop.ticks + 1)
+                for lag in (None, -lag_span, lag_span):
+                    plan = plan_transition(v0, a0, target, a_top, accel_ticks, period_s, lag=lag)
+                    dp1, v1, a1 = plan.state_at(period_s)
+                    stop = plan_transition(v1, a1, 0.0, a_top, accel_ticks, period_s, jerk=plan.jerk)
+                    worst = max(worst, abs(dp1) + stop.max_excursion())
+                    ticks = max(ticks, stop.ticks + 1)
     return StopReach(_REACH_SAFETY * worst, ticks)
 
 
@@ -68,8 +70,8 @@ class _AxisPredictions:
       (``AxisSmoother.plan_key``) and the positions it spans: once the real axis runs
       that very plan, its extent is known without running it out;
     - ``cruise_key`` / ``cruise_extent``: (target, the axis's target a_max, the stop's
-      a_max) of the last prediction made while cruising at the target, and its
-      extent relative to the axis position, which stays the same tick after tick of
+      a_max, the axis's lag) of the last prediction made while cruising at the target, and
+      its extent relative to the axis position, which stays the same tick after tick of
       the cruise (one plan of the smoother saved per cruising axis and tick).
     """
 
@@ -79,7 +81,7 @@ class _AxisPredictions:
         self.scratch = AxisSmoother(0.0, accel_ticks, period_s)
         self.stop_key: tuple | None = None
         self.stop_span = _PlanSpan(0.0, 0.0, 0.0)
-        self.cruise_key: tuple[float, float, float] | None = None
+        self.cruise_key: tuple[float, float, float, float] | None = None
         self.cruise_extent: StopExtent = NO_MOTION
 
 
@@ -103,13 +105,10 @@ class StopPredictor:
         b = self._b
         g_all = b.g
         ext_t: list[StopExtent] = [NO_MOTION] * 3         # the stop after one tick at T
-        ext_0: list[StopExtent | None] = [None] * 3       # the stop now (target 0), where needed
         for i in range(3):
             # An axis no nearby boundary depends on (box faces of other axes) needs no prediction.
             if any(g_all[j][i] != 0.0 for j in nearby):
                 ext_t[i] = self.extent(i, axes[i], T[i], a_cmd[i] if T[i] != 0.0 else a_last[i])
-            if T[i] == 0.0:
-                ext_0[i] = ext_t[i]
         failing = []
         d = b.d
         normals = b.n
@@ -120,16 +119,11 @@ class StopPredictor:
                 ni = n_j[i]
                 if ni == 0.0:
                     continue
+                # Each axis counted as far toward j as its own predicted stop goes, whatever its
+                # target: an axis turning away brakes as its plan does, which may be later than
+                # its stop now would (a fresh dt toward a target just beyond zero).
                 lo, hi, _ = ext_t[i]
-                toward = ni * lo if ni > 0.0 else ni * hi        # <= 0
-                if ni * T[i] >= 0.0 and T[i] != 0.0:
-                    # An axis moving away from j (or along it) gets no closer than its stop
-                    # now would take it: the smoother decelerates toward a target beyond 0.
-                    if ext_0[i] is None:
-                        ext_0[i] = self.extent(i, axes[i], 0.0, a_last[i])
-                    lo0, hi0, _ = ext_0[i]
-                    toward = max(toward, ni * lo0 if ni > 0.0 else ni * hi0)
-                worst += toward
+                worst += ni * lo if ni > 0.0 else ni * hi        # <= 0
             if worst < min(0.0, d[j]) - EPS_MM:
                 failing.append(j)
         box_first, box_end = b.box_first, b.box_end
@@ -149,7 +143,8 @@ class StopPredictor:
         cache = self._axes[i]
         cruise = axis.a == 0.0 and target == axis.v and not axis.in_transition
         if cruise:
-            key = (target, axis.target_a_max, a_max)
+            # A cruise keeps its lag, and a stop's length depends on it.
+            key = (target, axis.target_a_max, a_max, axis.lag)
             if cache.cruise_key == key:
                 return cache.cruise_extent
         s = cache.scratch
@@ -168,7 +163,11 @@ class StopPredictor:
         if plan_key is None:
             lo, hi, end = p1, p1, p1
         elif fresh_at is not None:
-            lo, hi, end = cache.stop_span = _plan_span(*s.plan_excursion(), fresh_at)
+            # The plan's least and largest displacement: a stop that starts while the axis
+            # still brakes hard reverses, and both of its legs count.
+            dp_end, dp_min, dp_max = s.plan_excursion()
+            lo, hi, end = cache.stop_span = _PlanSpan(fresh_at + dp_min, fresh_at + dp_max,
+                                                      fresh_at + dp_end)
             cache.stop_key = plan_key
         elif cache.stop_key == plan_key:
             lo, hi, end = cache.stop_span
@@ -185,16 +184,3 @@ class StopPredictor:
             cache.cruise_key, cache.cruise_extent = key, out
         return out
 
-
-def _plan_span(dp_end: float, excursion: float, start: float) -> _PlanSpan:
-    """The positions spanned by a stop plan starting at ``start``, from its end
-    displacement and largest excursion (AxisSmoother.plan_excursion).
-
-    A stop whose largest excursion is its end displacement is monotone (the
-    velocity keeps its sign), so it lies between start and end; otherwise only
-    the excursion's size is known and both sides are assumed.
-    """
-    end = start + dp_end
-    if excursion <= abs(dp_end) * (1.0 + 1e-9) + 1e-12:
-        return _PlanSpan(min(start, end), max(start, end), end)
-    return _PlanSpan(start - excursion, start + excursion, end)
