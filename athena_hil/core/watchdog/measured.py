@@ -6,7 +6,8 @@ q1..q3 (:class:`TipSolver`) and compares it with the commanded tip of the SYNC
 the drives were following, ``drives.demand_latency_syncs`` SYNCs before the one
 the feedback answered (:class:`SetpointHistory`).  Its verdicts:
 
-- a measured position that is NaN/inf, or measured joints without a tip: quick stop;
+- a measured position that is infinite, or measured joints without a tip: quick stop
+  (NaN: an axis that has not reported since the enable, nothing to judge);
 - the measured tip more than ``watchdog.tip_deviation_mm`` from that commanded tip,
   or nearer a workspace limit than ``limit_clearance_mm - tip_deviation_mm``: a drive
   does not follow.  When one drive accounts for the deviation, the others are
@@ -14,6 +15,9 @@ the feedback answered (:class:`SetpointHistory`).  Its verdicts:
   setpoint the path had where the lagging joint stands, so the tip returns to a
   tip the watchdog verified; at rest the drives quick-stop.  Otherwise they
   quick-stop at once.  docs/safety.md gives the reasons and the numbers.
+
+Near a workspace limit :class:`SingleDriveGuard` slows the command so that a drive
+that stops following is caught before the tip leaves the workspace.
 
 This module computes and keeps the measured state; the facade (the package's
 ``__init__``) records the verdicts in the supervision.
@@ -30,8 +34,8 @@ from athena_hil.core.kinematics import FKError, Kinematics, UnreachableError
 from athena_hil.drivers.base import AxisFeedback
 from athena_hil.drivers.busload import config_feedback_divisor
 
-#: The chord Newton steps from the commanded tip stop when a step is at most this (mm): a
-#: tenth of a micrometre, below the drives' count resolution (1 um on q1, q2).
+#: The Newton steps from the commanded tip end with a step of at most this (mm): a tenth
+#: of a micrometre, below the drives' count resolution (1 um on q1, q2).
 TIP_TOLERANCE_MM = 1e-4
 #: Steps before the solver gives up and asks the closed-form FK (Kinematics.fk).
 MAX_NEWTON_STEPS = 8
@@ -85,14 +89,14 @@ class MeasuredVerdict(NamedTuple):
 class TipSolver:
     """The tip of measured joints q1..q3, solved from a commanded tip nearby.
 
-    Chord Newton: X <- X - A0^-1 (q_meas - IKM(X)), with A0 (Qdot = -A Xdot) at the
-    commanded tip, starting there (its IKM is the commanded setpoint, known).  A step
-    costs one scalar IKM; the drives follow closely, so one or two steps reach
-    TIP_TOLERANCE_MM.  The error of the returned tip is below |A^-1| times the last
-    residual, i.e. at the tolerance.  Where the steps do not converge within
-    MAX_NEWTON_STEPS, or leave the reachable set, the closed-form FK decides
-    (Kinematics.fk, with the commanded tip choosing the det(A) side: the same tip
-    the steps would reach).  ``fallbacks`` counts those.
+    Newton steps X <- X - A^-1 (q_meas - IKM(X)) from the commanded tip (its IKM is the
+    commanded setpoint, known), with A (Qdot = -A Xdot) of the commanded tip, kept for
+    JACOBIAN_REFRESH_MM of its motion (the chord method; see :meth:`solve` for when A
+    is taken at the iterate).  A step costs one scalar IKM; the drives follow closely,
+    so one or two steps reach TIP_TOLERANCE_MM (10-30 us; one Kinematics.fk call costs
+    0.4-1 ms).  Where the steps do not converge within MAX_NEWTON_STEPS, or leave the
+    reachable set, the closed-form FK decides (Kinematics.fk, with the commanded tip
+    choosing the det(A) side: the tip the steps would reach).  ``fallbacks`` counts those.
     """
 
     def __init__(self, kinematics: Kinematics):
