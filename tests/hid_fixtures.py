@@ -6,6 +6,14 @@ and the fault matrix can use it too.  See ``athena_hil/sim/hid.py``.
 """
 
 from athena_hil.sim.hid import (  # noqa: F401  (re-exports for the tests)
-    COMBINED_LAYOUT_DEVICES, REPORT_BUTTONS, REPORT_ROTATION, REPORT_TRANSLATION, FakeHIDDevice,
-    buttons_report, combined_report, open_fake_spacemouse, rotation_report, translation_report,
+    COMBINED_LAYOUT_DEVICES,
+    REPORT_BUTTONS,
+    REPORT_ROTATION,
+    REPORT_TRANSLATION,
+    FakeHIDDevice,
+    buttons_report,
+    combined_report,
+    open_fake_spacemouse,
+    rotation_report,
+    translation_report,
 )

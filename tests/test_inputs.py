@@ -17,14 +17,26 @@ from hypothesis import strategies as st
 from pyspacemouse import AxisConvention, apply_axis_convention, get_device_specs
 
 from athena_hil.config import load_config
-from athena_hil.inputs.sources import (
-    DEFAULT_SCENARIO, UDEV_RULE, ZERO_DEFLECTION, InputError, InputSample, ReplayInput,
-    ScenarioInput, SpaceMouseInput, make_input,
-)
 from athena_hil.inputs.scenario import Scenario, ScenarioEvent, load_scenario
+from athena_hil.inputs.sources import (
+    DEFAULT_SCENARIO,
+    UDEV_RULE,
+    ZERO_DEFLECTION,
+    InputError,
+    InputSample,
+    ReplayInput,
+    ScenarioInput,
+    SpaceMouseInput,
+    make_input,
+)
 from tests.hid_fixtures import (
-    COMBINED_LAYOUT_DEVICES, FakeHIDDevice, buttons_report, combined_report,
-    open_fake_spacemouse, rotation_report, translation_report,
+    COMBINED_LAYOUT_DEVICES,
+    FakeHIDDevice,
+    buttons_report,
+    combined_report,
+    open_fake_spacemouse,
+    rotation_report,
+    translation_report,
 )
 
 AXIS_SCALE = 350.0      # devices.toml axis_scale of every listed device

@@ -23,7 +23,8 @@ SUB = 100          # integration sub-steps per tick in the independent implement
 
 
 def _tool():
-    spec = importlib.util.spec_from_file_location("paper_figures", Path(__file__).resolve().parents[1] / "tools" / "paper_figures.py")
+    tool = Path(__file__).resolve().parents[1] / "tools" / "paper_figures.py"
+    spec = importlib.util.spec_from_file_location("paper_figures", tool)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
@@ -100,7 +101,7 @@ def independent_tip(cfg, scenario):
         pos[0, axis] = p
         for k in range(n):
             if k % u == 0:
-                past = [e for t, e in zip(times, scenario.events) if t <= k * t_s + 1e-9]
+                past = [e for t, e in zip(times, scenario.events, strict=True) if t <= k * t_s + 1e-9]
                 v_new, a_new = _level(past[-1].deflection[axis]) if past else (0.0, 0.0)
                 if v_new != target:
                     a_lim = max(target_a, a_new, abs(a))

@@ -106,5 +106,5 @@ def test_low_latency_input_delay_meets_its_goal_where_the_default_does_not(low_l
     report = analyse_run(_run(tmp_path, str(C.DEFAULT_CONFIG_PATH)))
     measured = sorted(report.records["input_delay_ms"].values)
     assert len(measured) == len(expected)
-    assert all(math.isclose(m, e, abs_tol=1e-6) for m, e in zip(measured, sorted(expected)))
+    assert all(math.isclose(m, e, abs_tol=1e-6) for m, e in zip(measured, sorted(expected), strict=True))
     assert max(expected) > goal_ms

@@ -7,7 +7,12 @@ import math
 import pytest
 
 from athena_hil.inputs.scenario import (
-    Scenario, ScenarioError, ScenarioEvent, deflection_at_tick, load_scenario, parse_scenario,
+    Scenario,
+    ScenarioError,
+    ScenarioEvent,
+    deflection_at_tick,
+    load_scenario,
+    parse_scenario,
     resolve_scenario_path,
 )
 
@@ -88,7 +93,8 @@ def test_yaml_syntax_error_has_line_and_column(tmp_path):
     (_doc(events=[{"time_s": 0.1, "deflection": [0, 0]}]), r"events\[0\]\.deflection': found a list of 2"),
     (_doc(events=[{"time_s": 0.1, "deflection": [0, 0, 0, 0, 0]}]), r"found a list of 5"),
     (_doc(events=[{"time_s": 0.1, "deflection": 0.5}]), r"events\[0\]\.deflection'.*list of 3"),
-    (_doc(events=[{"time_s": 0.1, "deflection": [0, "a", 0]}]), r"deflection\[1\]': found string 'a', expected a number"),
+    (_doc(events=[{"time_s": 0.1, "deflection": [0, "a", 0]}]),
+     r"deflection\[1\]': found string 'a', expected a number"),
     (_doc(events=[{"time_s": 0.1, "deflection": [0, 0, False]}]), r"deflection\[2\]': found boolean False"),
     (_doc(events=[{"time_s": 0.1, "deflection": [0, math.nan, 0]}]), r"deflection\[1\]'.*finite"),
     (_doc(events=[{"time_s": 0.1, "deflection": [1.5, 0, 0]}]), r"deflection\[0\]': found 1\.5.*\[-1, 1\]"),

@@ -18,13 +18,12 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from athena_hil.config import load_config
 from athena_hil.core.command import CommandMapper
 from athena_hil.core.cycle import Cycle, CycleInput
-from athena_hil.config import load_config
-from athena_hil.core.kinematics import Kinematics, NonFiniteInputError, UnreachableError
+from athena_hil.core.kinematics import Kinematics, UnreachableError
 from athena_hil.core.smoothing import AxisSmoother, Smoother
-from athena_hil.core.watchdog import (DRIVE_REACTIONS, StopKind, Watchdog, WatchdogState,
-                                 drive_reaction)
+from athena_hil.core.watchdog import DRIVE_REACTIONS, StopKind, Watchdog, WatchdogState, drive_reaction
 from athena_hil.core.watchdog.boundaries import Boundaries
 from athena_hil.core.watchdog.stop_predictor import StopPredictor
 from athena_hil.drivers.base import DriveEvent, DriveEventKind
@@ -488,7 +487,7 @@ STEP = st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1), st.intege
 def test_random_deflections_near_a_corner_never_cross(steps, corner):
     box = CFG.limits.workspace.box_mm
     # start 2 mm inside a corner of the box (clipped into the l_ins range by the watchdog's own check)
-    tip0 = tuple((hi - 3.0) if s > 0 else (lo + 3.0) for s, (lo, hi) in zip(corner, box))
+    tip0 = tuple((hi - 3.0) if s > 0 else (lo + 3.0) for s, (lo, hi) in zip(corner, box, strict=True))
     wd = Watchdog(CFG, KIN)
     if wd.check_pose(tip0):
         tip0 = X0
@@ -500,7 +499,7 @@ def test_random_deflections_near_a_corner_never_cross(steps, corner):
     run = closed_loop(CFG, lambda now: [d for t0, d in schedule if t0 <= now][-1], t + 0.6, tip0, wd=wd)
     lo_l, hi_l = CFG.limits.workspace.l_ins_mm
     for p in run.tips:
-        for c, (lo, hi) in zip(p, box):
+        for c, (lo, hi) in zip(p, box, strict=True):
             assert lo + CLEAR - CLEAR_USED <= c <= hi - CLEAR + CLEAR_USED
         l = math.sqrt(sum(c * c for c in p))
         assert lo_l + CLEAR - CLEAR_USED <= l <= hi_l - CLEAR + CLEAR_USED

@@ -76,18 +76,18 @@ from pathlib import Path
 
 import can
 
-from athena_hil.config import DEFAULT_CONFIG_PATH, RobotConfig, load_config
-from athena_hil.inputs.sources import ScenarioInput
-from athena_hil.core.kinematics import Kinematics
-from athena_hil.shell.loop import ControlLoop
-from athena_hil.shell.records import STREAMS
-from athena_hil.shell.recorder import Recorder
-from athena_hil.inputs.scenario import Scenario, ScenarioEvent, load_scenario
-from athena_hil.core.smoothing import STRETCH_JERK_FACTOR, Smoother
 from athena_hil.analysis.stats import summarise
-from athena_hil.shell.timebase import FixedRateScheduler, SteppedClock
+from athena_hil.config import DEFAULT_CONFIG_PATH, RobotConfig, load_config
+from athena_hil.core.kinematics import Kinematics
+from athena_hil.core.smoothing import STRETCH_JERK_FACTOR, Smoother
 from athena_hil.drivers.master import CiA402Drives
 from athena_hil.drivers.simsystem import start_simulated_system
+from athena_hil.inputs.scenario import Scenario, ScenarioEvent, load_scenario
+from athena_hil.inputs.sources import ScenarioInput
+from athena_hil.shell.loop import ControlLoop
+from athena_hil.shell.recorder import Recorder
+from athena_hil.shell.records import STREAMS
+from athena_hil.shell.timebase import FixedRateScheduler, SteppedClock
 
 STAGES = ("input_us", "poll_us", "command_us", "watchdog_us", "smoothing_us", "kinematics_us",
           "encode_us", "record_us")
@@ -318,7 +318,7 @@ def smoother_vs_ruckig(cfg: RobotConfig, targets: list[tuple], tip, passes: int)
         s_ns, r_ns, rs_ns = [], [], []
         gc.disable()
         try:
-            for tg, changed, new_target in zip(targets, replan, retarget):
+            for tg, changed, new_target in zip(targets, replan, retarget, strict=True):
                 t0 = _clock()
                 if new_target:
                     sm.set_targets(tg)
@@ -342,7 +342,7 @@ def smoother_vs_ruckig(cfg: RobotConfig, targets: list[tuple], tip, passes: int)
                 t3 = _clock()
                 # What the loop needs of it: the new state as Python floats (Smoother.step
                 # returns it); the update alone leaves it inside Ruckig.
-                out.new_position, out.new_velocity, out.new_acceleration
+                _ = (out.new_position, out.new_velocity, out.new_acceleration)
                 t4 = _clock()
                 s_ns.append(t1 - t0)
                 r_ns.append(t3 - t2)
@@ -355,7 +355,7 @@ def smoother_vs_ruckig(cfg: RobotConfig, targets: list[tuple], tip, passes: int)
     for key, per_pass in runs.items():
         values = _least_per_tick(per_pass)
         res[f"{key}_us"] = summarise(values, 1e3)
-        res[f"{key}_replan_us"] = summarise([v for v, c in zip(values, replan) if c], 1e3)
+        res[f"{key}_replan_us"] = summarise([v for v, c in zip(values, replan, strict=True) if c], 1e3)
     res["ratio"] = {ref: _ratios(res, ref) for ref in ("ruckig", "ruckig_with_state")}
     return res
 
@@ -365,7 +365,7 @@ def _least_per_tick(runs: list[list[int]]) -> list[int]:
     the interruptions of a shared machine, which hit a tick in one run, not in all."""
     if len({len(r) for r in runs}) != 1:
         raise RuntimeError(f"bench runs of unequal length {[len(r) for r in runs]}: not deterministic")
-    return [min(values) for values in zip(*runs)]
+    return [min(values) for values in zip(*runs, strict=True)]
 
 
 def _ratios(res: dict, ref: str) -> dict:
@@ -452,7 +452,7 @@ def _targets(report: dict) -> dict:
     names = dict.fromkeys(n for c in report["configs"].values() for n in c["sequences"])
     for name in names:
         seqs = [c["sequences"][name] for c in report["configs"].values() if name in c["sequences"]]
-        def worst(key):
+        def worst(key, seqs=seqs):
             return max(sq["null_bus"][key]["p99"] for sq in seqs)
         wall, cpu = worst("total_least_of_repeats_us"), worst("total_cpu_least_of_repeats_us")
         entry = {"total_p99_us_worst": wall, "total_cpu_p99_us_worst": cpu,
@@ -521,7 +521,8 @@ def main(argv: list[str] | None = None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--json", action="store_true", help="print the report as JSON")
     ap.add_argument("--cycles", type=int, default=10000, help="cycles per run (>= 10000 for the figures)")
-    ap.add_argument("--config", default=str(DEFAULT_CONFIG_PATH), help="robot.yaml (default: the shipped robot.yaml, the paper's values)")
+    ap.add_argument("--config", default=str(DEFAULT_CONFIG_PATH),
+                    help="robot.yaml (default: the shipped one, the paper's values)")
     ap.add_argument("--rates", nargs="+", choices=RATES, default=list(RATES),
                     help="the config's own rate and/or the same at 1 kHz (default both)")
     ap.add_argument("--sequences", nargs="+", choices=SEQUENCES, default=list(SEQUENCES))

@@ -552,7 +552,7 @@ class Kinematics:
             minus = v - scale[..., None] * e
             h_plus = self._jet_q(s, plus[..., 0], plus[..., 1], plus[..., 2], 0.0, 0.0, 0.0)[3:]
             h_minus = self._jet_q(s, minus[..., 0], minus[..., 1], minus[..., 2], 0.0, 0.0, 0.0)[3:]
-            cols.append(np.stack([(hm - hp) / (4.0 * scale) for hp, hm in zip(h_plus, h_minus)], axis=-1))
+            cols.append(np.stack([(hm - hp) / (4.0 * scale) for hp, hm in zip(h_plus, h_minus, strict=True)], axis=-1))
         return np.stack(cols, axis=-1)
 
     def det_a(self, tip_mm):
@@ -602,7 +602,7 @@ class Kinematics:
         A margin not evaluable because an earlier condition fails is -inf.
         """
         x, y, z = _one_tip(tip_mm)
-        return dict(zip(MARGIN_NAMES, self._margins(x, y, z)))
+        return dict(zip(MARGIN_NAMES, self._margins(x, y, z), strict=True))
 
     def margin_values(self, x_mm: float, y_mm: float, z_mm: float) -> tuple[float, ...]:
         """The values of :meth:`margins` in MARGIN_NAMES order for a finite float tip (the
@@ -615,7 +615,7 @@ class Kinematics:
         Never raises for a finite tip (NonFiniteInputError otherwise).
         """
         x, y, z = _one_tip(tip_mm)
-        m = dict(zip(MARGIN_NAMES, self._margins(x, y, z)))
+        m = dict(zip(MARGIN_NAMES, self._margins(x, y, z), strict=True))
         failing = _failing(m)
         if failing:
             return Reachability(False, failing, m)

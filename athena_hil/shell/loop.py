@@ -27,8 +27,7 @@ from athena_hil.core.watchdog import StopKind, WatchdogEvent, WatchdogState
 from athena_hil.drivers.base import SetpointRefused
 from athena_hil.inputs.sources import InputSample, InputSource
 from athena_hil.shell.recorder import Recorder
-from athena_hil.shell.records import (EVENTS_STREAM, TIMING_STREAM, TRAJECTORY_STREAM, EventRow, TimingRow,
-                                      TrajectoryRow)
+from athena_hil.shell.records import EVENTS_STREAM, TIMING_STREAM, TRAJECTORY_STREAM, EventRow, TimingRow, TrajectoryRow
 from athena_hil.shell.timebase import FixedRateScheduler, Wake
 
 # After a CiA 402 quick stop the drives decelerate on their own; the loop keeps
@@ -42,7 +41,7 @@ def quick_stop_hold_ticks(cfg: RobotConfig) -> int:
     max_acceleration) plus 2 ticks.  Disabling a drive that still moves lets it coast."""
     t_s = cfg.timing.setpoint_period_s
     j = cfg.limits.joints
-    brake_s = max(v / a for v, a in zip(j.max_velocity, j.max_acceleration))
+    brake_s = max(v / a for v, a in zip(j.max_velocity, j.max_acceleration, strict=True))
     return max(1, round(QUICK_STOP_HOLD_S / t_s), math.ceil(brake_s / t_s - 1e-9) + 2)
 
 

@@ -36,11 +36,14 @@ from typing import Iterable, Sequence
 
 from easyhid import HIDException
 from pyspacemouse import (
-    AxisConvention, SpaceMouseDevice, apply_axis_convention, get_device_specs,
+    AxisConvention,
+    SpaceMouseDevice,
+    apply_axis_convention,
+    get_device_specs,
 )
 
-from athena_hil.inputs.sources import InputError, SpaceMouseInput
 from athena_hil.inputs.scenario import Scenario, deflection_at_tick, event_ticks
+from athena_hil.inputs.sources import InputError, SpaceMouseInput
 
 REPORT_TRANSLATION = 1
 REPORT_ROTATION = 2
