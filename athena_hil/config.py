@@ -721,6 +721,7 @@ def parse_config(data: Any, source: str = "<config>") -> RobotConfig:
                       drives, bus, simulator)
     check_bus_load(cfg)
     check_lag_detection(cfg)
+    check_setpoint_resolution(cfg)
     return dataclasses.replace(cfg, warnings=tuple(config_warnings(cfg)))
 
 
@@ -810,6 +811,34 @@ def _window_tip_effect_mm(geometry: Geometry, kinematics: KinematicsConfig, l_in
         return 0.0
     d = np.linalg.inv(kin.jacobian(tips))
     return float((np.linalg.norm(d, axis=-2) * np.array(window)).sum(-1).max())
+
+
+def setpoint_resolution_tip_mm(cfg: RobotConfig) -> float:
+    """The most that rounding the q1..q3 setpoints to whole encoder counts (half a count each,
+    drives.axes counts_per_unit) moves the tip: the Jacobian bound over the workspace of
+    :func:`window_tip_effect_mm`.  q4 turns the instrument about its axis: no tip motion."""
+    ws = cfg.limits.workspace
+    half_counts = tuple(0.5 / axis.counts_per_unit for axis in cfg.drives.axes[:3])
+    return _window_tip_effect_mm(cfg.geometry, cfg.kinematics, ws.l_ins_mm, ws.cone_axis,
+                                 ws.cone_half_angle_rad, ws.box_mm, half_counts,
+                                 cfg.watchdog.kinematic_margin_mm)
+
+
+def check_setpoint_resolution(cfg: RobotConfig) -> None:
+    """Refuse encoder resolutions whose rounding could put a setpoint on the bus outside a
+    limit: the stop guarantee keeps the commanded tip watchdog.limit_clearance_mm inside,
+    and the counts the drives get are within :func:`setpoint_resolution_tip_mm` of it, which
+    must be less than that clearance (docs/safety.md)."""
+    effect = setpoint_resolution_tip_mm(cfg)
+    clearance = cfg.watchdog.limit_clearance_mm
+    if effect < clearance:
+        return
+    counts = [axis.counts_per_unit for axis in cfg.drives.axes[:3]]
+    raise ConfigError(
+        f"{cfg.source}: key 'watchdog.limit_clearance_mm': found {clearance:g} mm, but rounding "
+        f"the setpoints to whole counts (drives.axes counts_per_unit {counts} for q1..q3) moves "
+        f"the tip up to {effect:.3g} mm (Jacobian bound over the workspace); expected a clearance "
+        f"larger than that, or finer counts_per_unit, so that no setpoint sent lies outside a limit")
 
 
 def config_warnings(cfg: RobotConfig) -> list[str]:

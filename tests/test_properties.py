@@ -17,10 +17,16 @@ every cycle must satisfy:
 And a replay of a recorded run sends the same setpoints, bit for bit.
 
 Examples are derandomized (no example database): CI runs the same ones every time.
+
+The stop guarantee for every configuration check-config accepts: the targets handed out near
+a limit are the ones the guarantee verified (the creep rule acts before it); a narrow cone
+grazed without clearance is never left; encoders too coarse for the clearance are refused;
+check-config states the acceleration limit per axis and its vector maximum.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 import random
 import struct
@@ -28,9 +34,11 @@ import tempfile
 from pathlib import Path
 
 import can
+import pytest
 from hypothesis import HealthCheck, Phase, example, given, settings
 from hypothesis import strategies as st
 
+from athena_hil.config import DEFAULT_CONFIG_PATH as DEFAULT_CONFIG
 from athena_hil.config import load_config
 from athena_hil.core.kinematics import Kinematics
 from athena_hil.core.watchdog import Watchdog
@@ -67,7 +75,7 @@ def cycle_payloads(run: Path, traj: list[dict]) -> list[dict[int, bytes]]:
     each row's setpoints (to counts) are the targets of exactly one SYNC, in order, and
     every SYNC between the first and the last cycle belongs to a row."""
     groups = cycle_groups = cyclic_groups(run / "can.log")
-    expected = [[s.to_counts(float(r[c])) for s, c in zip(SCALES, Q_COLUMNS)] for r in traj]
+    expected = [[s.to_counts(float(r[c])) for s, c in zip(SCALES, Q_COLUMNS, strict=True)] for r in traj]
 
     def targets(g):
         return [RPDO1.unpack(g[s.node_id])[1] if s.node_id in g else None for s in SCALES]
@@ -105,7 +113,7 @@ def check_invariants(run: Path) -> None:
         q = [row[i] for row in sent]
         assert lo - half_count <= min(q) and max(q) <= hi + half_count, sc.axis
         step = CFG.limits.joints.max_velocity[i] * T_S + 1.0 / sc.counts_per_unit
-        assert max(abs(b - a) for a, b in zip(q, q[1:])) <= step, sc.axis
+        assert max(abs(b - a) for a, b in itertools.pairwise(q)) <= step, sc.axis
     # -- |a| <= a_max per Cartesian axis, every cycle
     for col in ("ax_mm_s2", "ay_mm_s2", "az_mm_s2"):
         assert max(abs(float(r[col])) for r in traj) <= A_MAX * (1 + 1e-9), col
@@ -134,7 +142,7 @@ def _scenario_events(draw):
 
 
 def _run(tmp: Path, evs, offset) -> Path:
-    tip = [x + dx for x, dx in zip(X0, offset)]
+    tip = [x + dx for x, dx in zip(X0, offset, strict=True)]
     scenario = write_scenario(tmp / "random.yaml", evs, duration_s=DURATION_S)
     out = tmp / "run"
     assert run_sim(out, "--scenario", str(scenario), "--sim-initial-tip",
@@ -150,7 +158,7 @@ def _run(tmp: Path, evs, offset) -> Path:
 @example([(10, (1.0, 0.0, 0.0)), (1500, (-1.0, 1.0, 0.0)), (1500, (0.0, -1.0, -1.0)),
           (1500, (1.0, 1.0, 1.0))], (0.0, 0.0, 0.0))
 def test_random_hand_over_60_s_keeps_every_invariant(evs, offset):
-    tip = [x + dx for x, dx in zip(X0, offset)]
+    tip = [x + dx for x, dx in zip(X0, offset, strict=True)]
     if Watchdog(CFG, KIN).check_pose(tip):
         return      # a start pose outside the limits is refused (tests/test_run_e2e.py)
     with tempfile.TemporaryDirectory() as tmp:
@@ -164,7 +172,7 @@ def test_replay_sends_the_same_setpoints_bit_for_bit(tmp_path):
     offset = (2.0, -1.5, 1.0)
     original = _run(tmp_path, _scenario_events(evs), offset)
     replayed = tmp_path / "replayed"
-    tip = [x + dx for x, dx in zip(X0, offset)]
+    tip = [x + dx for x, dx in zip(X0, offset, strict=True)]
     # the same start pose; the replay ends where the original's stop began, by itself
     assert run_sim(replayed, "--input", "replay", "--replay", str(original), "--sim-initial-tip",
                    *(repr(c) for c in tip)) == 0
@@ -175,3 +183,133 @@ def test_replay_sends_the_same_setpoints_bit_for_bit(tmp_path):
     assert cycle_payloads(original, a) == cycle_payloads(replayed, b)
     # and the payloads are not all the same (the run moved)
     assert len({tuple(sorted(g.items())) for g in cycle_payloads(original, a)}) > 100
+
+
+# --------------------------------------------------------------------- every accepted config
+def _grazing_cone(cfg, tip_radius_in_mm: float, angle_rad: float, deflection_mix):
+    """A start ``tip_radius_in_mm`` inside the cone's surface at X0's distance along its axis,
+    at ``angle_rad`` around it, and a deflection mostly along the surface, partly out."""
+    import numpy as np
+
+    ws = cfg.limits.workspace
+    a = np.array(ws.cone_axis) / np.linalg.norm(ws.cone_axis)
+    u = np.cross(a, [1.0, 0.0, 0.0])
+    u /= np.linalg.norm(u)
+    w = np.cross(a, u)
+    radial = math.cos(angle_rad) * u + math.sin(angle_rad) * w
+    along = float(np.array(X0) @ a)
+    start = along * a + (along * math.tan(ws.cone_half_angle_rad) - tip_radius_in_mm) * radial
+    tangent, out, axial = deflection_mix
+    d = np.cross(a, radial) * tangent + radial * out + a * axial
+    return tuple(float(c) for c in start), tuple(float(c) for c in d / np.abs(d).max())
+
+
+def _narrow_cone(clearance_mm: float):
+    import dataclasses
+
+    ws = dataclasses.replace(CFG.limits.workspace, box_mm=None, cone_half_angle_rad=math.radians(5.0))
+    return dataclasses.replace(CFG, limits=dataclasses.replace(CFG.limits, workspace=ws),
+                               watchdog=dataclasses.replace(CFG.watchdog, limit_clearance_mm=clearance_mm))
+
+
+def test_the_targets_handed_out_near_a_limit_are_the_ones_verified():
+    """The creep rule (a scaled target below 5 % of the lowest level is rest) acts before the
+    stop guarantee, never after it: in slides along a 5 degree cone, every tick whose targets
+    the guarantee checked hands out the targets it accepted (it used to zero a slow axis
+    after the check: grazing the cone then ended 4 um outside with no clearance)."""
+    import random
+
+    from athena_hil.core.cycle import Cycle, CycleInput
+    from athena_hil.core.watchdog import stop_predictor
+
+    cfg = _narrow_cone(0.02)
+    checked: list = []
+    real_failing = stop_predictor.StopPredictor.failing
+
+    def recording(self, smoother, T, *args):
+        failing = real_failing(self, smoother, T, *args)
+        checked.append((tuple(T[:3]), not failing))
+        return failing
+
+    rng = random.Random(3)
+    stop_predictor.StopPredictor.failing = recording
+    try:
+        guaranteed = 0
+        for _ in range(12):
+            start, d = _grazing_cone(cfg, rng.uniform(0.3, 3.0), rng.uniform(0.0, 2 * math.pi),
+                                     (rng.uniform(-1, 1), rng.uniform(0.0, 0.7), rng.uniform(-0.3, 0.3)))
+            cycle = Cycle(cfg, KIN, start)
+            for k in range(300):
+                checked.clear()
+                r = cycle.step(CycleInput(k, (*d, 0.0) if k % 10 == 0 else None))
+                accepted = [T for T, ok in checked if ok]
+                handed_out = tuple(t[0] for t in r.targets.targets[:3])
+                if checked and any(handed_out):
+                    guaranteed += 1
+                    assert accepted and handed_out == accepted[-1], (k, handed_out, checked)
+    finally:
+        stop_predictor.StopPredictor.failing = real_failing
+    assert guaranteed > 1000
+
+
+def test_grazing_a_narrow_cone_without_clearance_never_leaves_it():
+    """The issue's case: with limit_clearance_mm 0 (ideal encoders: check-config refuses 0 with
+    real ones), slides along a 5 degree cone stay inside it (they ended 4 um outside)."""
+    import numpy as np
+
+    from athena_hil.core.cycle import Cycle, CycleInput
+
+    cfg = _narrow_cone(0.0)
+    ws = cfg.limits.workspace
+    a = np.array(ws.cone_axis) / np.linalg.norm(ws.cone_axis)
+    for angle in np.linspace(0.0, 2 * math.pi, 8, endpoint=False):
+        for out in (0.05, 0.15, 0.3, 0.6):
+            start, d = _grazing_cone(cfg, 1.5, float(angle), (1.0, out, 0.0))
+            cycle = Cycle(cfg, KIN, start)
+            for k in range(400):
+                sample = ((*d, 0.0) if k < 300 else (0.0,) * 4) if k % 10 == 0 else None
+                o = cycle.step(CycleInput(k, sample)).output
+                p = np.array((o.x_mm, o.y_mm, o.z_mm))
+                length, along = np.linalg.norm(p), p @ a
+                margin = (math.sin(ws.cone_half_angle_rad) * along
+                          - math.cos(ws.cone_half_angle_rad) * math.sqrt(max(0.0, length ** 2 - along ** 2)))
+                assert margin >= -1e-9, (angle, out, k, margin)
+
+
+def test_check_config_refuses_encoders_too_coarse_for_the_clearance(tmp_path, capsys):
+    """Rounding the setpoints to whole counts moves the tip; with 1 count/mm on q1 and q2 the
+    counts on the bus were 0.52 mm outside box.z_max while the tip was 0.58 mm inside.
+    check-config now refuses a resolution whose Jacobian bound over the workspace is not
+    below the clearance, and prints the bound of one it accepts."""
+    import json
+
+    from athena_hil.cli.main import EXIT_USAGE_ERROR, main
+    from athena_hil.config import setpoint_resolution_tip_mm
+    from tests.e2e_helpers import write_config
+
+    def coarse(data):
+        for axis in data["drives"]["axes"][:2]:
+            axis["counts_per_unit"] = 1.0
+
+    path = write_config(tmp_path / "coarse.yaml", coarse)
+    assert main(["check-config", str(path)]) == EXIT_USAGE_ERROR
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "watchdog.limit_clearance_mm" in err[0] and "counts_per_unit" in err[0], err
+    assert main(["check-config", "--json", str(DEFAULT_CONFIG)]) == 0
+    derived = json.loads(capsys.readouterr().out)["derived"]
+    assert derived["setpoint_resolution_tip_mm"] == pytest.approx(setpoint_resolution_tip_mm(CFG))
+    assert 0.0 < derived["setpoint_resolution_tip_mm"] < CFG.watchdog.limit_clearance_mm
+
+
+def test_check_config_states_the_acceleration_limit_per_axis_and_its_vector_maximum(capsys):
+    """a_max is per axis: a diagonal deflection accelerates the tip at up to sqrt(3) a_max as
+    a vector (104 mm/s^2 with 60 per axis).  check-config says so and prints both."""
+    import json
+
+    from athena_hil.cli.main import main
+
+    assert main(["check-config", "--json", str(DEFAULT_CONFIG)]) == 0
+    limits = json.loads(capsys.readouterr().out)["derived"]["acceleration_limits"]
+    assert limits["limit"].startswith("per axis")
+    assert limits["per_axis_mm_s2"] == A_MAX
+    assert limits["vector_max_mm_s2"] == pytest.approx(math.sqrt(3.0) * A_MAX)

@@ -7,10 +7,11 @@ Per cycle with a non-zero command (docs/watchdog.md):
 2. comfort: the approach speed toward each nearby boundary at most d / slowdown_time_s
    (and what the smoother can stop within d), by scaling only the axes whose target
    moves toward it, so the tip slides along a boundary and motion away from one is
-   never scaled;
+   never scaled; a scaled target below the creep speed is then 0;
 3. guarantee: the targets are accepted only if the stop after one tick at them ends
    inside (:class:`StopPredictor`); otherwise the approaching axes, then all axes,
    get target 0, which is always safe: it is the stop the previous cycle verified.
+   The targets verified are the ones handed out: nothing changes them after this step.
 
 The twist channel (q4) gets the same rules, 1-D and exact, against the q4 limits.
 """
@@ -144,6 +145,13 @@ class Shaper:
             s = self._comfort(j, T)
             if s < 1.0 and (s < best or limit is None):
                 best, limit = s, Limit(b.names[j], None, j, s)
+        # The creep rule before the guarantee, so that the targets verified are the ones
+        # handed out (targets() finds nothing more to cut).  A target below the creep speed
+        # has been scaled: every level is at least 20 times the creep speed.
+        creep = self._creep
+        for i in range(3):
+            if abs(T[i]) < creep:
+                T[i] = 0.0
         # Guarantee: only a boundary within a stop's reach can be crossed by it.
         d, reach_mm = b.d, self._reach_mm
         critical = [j for j in nearby if d[j] < reach_mm]
