@@ -1,16 +1,16 @@
-# ATHENA low-latency profile: the seed's robot.yaml with the space mouse read every
+# ATHENA low-latency profile: the paper's robot.yaml with the space mouse read every
 # cycle (T_S = t_s = 10 ms instead of 100 ms), everything else unchanged.
 #
-# The seed samples the mouse every T_S = 100 ms, so its input delay is d_I >= T_S
+# The paper samples the mouse every T_S = 100 ms, so its input delay is d_I >= T_S
 # (Note 2).  Here every cycle reads the newest report; the smoother plans a
 # transition whenever the mapped level changes, with the same rules and
 # guarantees (|a| <= a_max of the levels involved; the new level reached exactly
 # dt after the sample, or a whole number of ticks later for the reversals that the
-# seed's config stretches too; no drift; Note 1 dt > T_S holds: 0.25 s > 0.01 s).
+# paper's config stretches too; no drift; Note 1 dt > T_S holds: 0.25 s > 0.01 s).
 # Measured input delay: docs/performance.md.  Validate with:
 #   athena-hil check-config config/profiles/low-latency.yaml
 
-geometry:                  # seed Section 4
+geometry:                  # the paper's Section 4
   l0_mm: 300.0
   l1_mm: 200.0
   l2_mm: 150.0
@@ -30,14 +30,14 @@ kinematics:
 
 timing:
   setpoint_period_s: 0.01  # t_s: setpoint/SYNC period (100 Hz)
-  input_period_s: 0.01     # T_S = t_s: the space mouse is read every cycle (seed: 0.1)
+  input_period_s: 0.01     # T_S = t_s: the space mouse is read every cycle (the paper: 0.1)
   accel_time_s: 0.25       # dt: constant acceleration time of every transition (Note 1: dt > T_S)
 
-command:                   # seed Definition 1, per Cartesian axis
+command:                   # the paper's Definition 1, per Cartesian axis
   breakpoints: [0.1, 0.6]  # |deflection| at which level j starts; below the first: 0
   levels_mm_s: [5.0, 10.0]
   a_max_mm_s2: [30.0, 60.0]
-  hysteresis: 0.05         # |deflection| band around each breakpoint (0 = the seed's mapping)
+  hysteresis: 0.05         # |deflection| band around each breakpoint (0 = the paper's mapping)
   twist:                   # optional q4 channel (space-mouse twist -> instrument roll)
     enabled: false
     levels_rad_s: [0.2, 0.4]
@@ -45,7 +45,7 @@ command:                   # seed Definition 1, per Cartesian axis
 
 initial_tip_mm: [200.0, 150.0, -100.0]   # X0
 
-# PLACEHOLDER LIMITS: chosen to contain the seed's Table 1 run with margin.
+# PLACEHOLDER LIMITS: chosen to contain the paper's Table 1 run with margin.
 # Replace with the real robot's values before any use on hardware.
 limits:
   placeholder: true

@@ -217,8 +217,9 @@ def main() -> None:
     c.write("a_list", "top level", "a mapping of sections", "- geometry\n- timing\n")
     c.write("a_scalar", "top level", "a mapping of sections", "robot\n")
     body, line = text_edit(text, "geometry:", "geometry:")
-    latin1 = body.replace("# seed Section 4", "# seed Section 4 (caf\xe9)").encode("latin-1")
-    c.write("not_utf8", f"byte 0xe9 at line {line}, column {len('geometry:                  # seed Section 4 (caf') + 1}",
+    latin1 = body.replace("# the paper's Section 4", "# the paper's Section 4 (caf\xe9)").encode("latin-1")
+    column = len("geometry:                  # the paper's Section 4 (caf") + 1
+    c.write("not_utf8", f"byte 0xe9 at line {line}, column {column}",
             "expected a UTF-8", latin1)
     print(f"{len(c.names) + 1} files in {OUT}")
 

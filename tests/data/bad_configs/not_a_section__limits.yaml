@@ -18,7 +18,7 @@ command:
 initial_tip_mm: [200.0, 150.0, -100.0]
 limits: 5
 watchdog: {det_warn: 0.05, det_stop: 0.02, kinematic_margin_mm: 2.0, limit_clearance_mm: 0.5,
-  slowdown_time_s: 0.5, input_timeout_s: 0.5, max_consecutive_overruns: 5}
+  slowdown_time_s: 0.5, tip_deviation_mm: 0.15, input_timeout_s: 0.5, max_consecutive_overruns: 5}
 loop:
   spin_margin_s: 0.0002
   send_policy: deadline

@@ -34,7 +34,7 @@ limits:
       y: [135.0, 165.0]
       z: [-115.0, -80.0]
 watchdog: {det_warn: 0.05, det_stop: 0.02, kinematic_margin_mm: 2.0, limit_clearance_mm: 0.5,
-  slowdown_time_s: 0.5, input_timeout_s: 0.5, max_consecutive_overruns: 5}
+  slowdown_time_s: 0.5, tip_deviation_mm: 0.15, input_timeout_s: 0.5, max_consecutive_overruns: 5}
 loop:
   spin_margin_s: 0.0002
   send_policy: deadline

@@ -1,10 +1,10 @@
 # expect: line 65, column 3 | key 'det_stop' given twice
 # ATHENA parallel robot for pancreatic MIS: the robot as the bridge sees it.
 #
-# Defaults are the seed paper's case study (Section 4). Every key carries its
+# Defaults are the paper's case study (Section 4). Every key carries its
 # unit. Validate a changed file with:  athena-hil check-config config/robot.yaml
 
-geometry:                  # seed Section 4
+geometry:                  # the paper's Section 4
   l0_mm: 300.0
   l1_mm: 200.0
   l2_mm: 150.0
@@ -27,11 +27,11 @@ timing:
   input_period_s: 0.1      # T_S: space-mouse sampling period, an integer multiple of t_s
   accel_time_s: 0.25       # dt: constant acceleration time of every transition (Note 1: dt > T_S)
 
-command:                   # seed Definition 1, per Cartesian axis
+command:                   # the paper's Definition 1, per Cartesian axis
   breakpoints: [0.1, 0.6]  # |deflection| at which level j starts; below the first: 0
   levels_mm_s: [5.0, 10.0]
   a_max_mm_s2: [30.0, 60.0]
-  hysteresis: 0.05         # |deflection| band around each breakpoint (0 = the seed's mapping)
+  hysteresis: 0.05         # |deflection| band around each breakpoint (0 = the paper's mapping)
   twist:                   # optional q4 channel (space-mouse twist -> instrument roll)
     enabled: false
     levels_rad_s: [0.2, 0.4]
@@ -39,7 +39,7 @@ command:                   # seed Definition 1, per Cartesian axis
 
 initial_tip_mm: [200.0, 150.0, -100.0]   # X0
 
-# PLACEHOLDER LIMITS: chosen to contain the seed's Table 1 run with margin.
+# PLACEHOLDER LIMITS: chosen to contain the paper's Table 1 run with margin.
 # Replace with the real robot's values before any use on hardware.
 limits:
   placeholder: true
@@ -66,6 +66,8 @@ watchdog:
   kinematic_margin_mm: 2.0 # stop this far before a reachability boundary
   limit_clearance_mm: 0.5  # come to rest at least this far (tip) inside workspace and joint limits
   slowdown_time_s: 0.5     # near a boundary: approach speed <= remaining distance / this
+  tip_deviation_mm: 0.15   # the drives' measured tip may lag the commanded one by this;
+                           # beyond it a drive does not follow (docs/safety.md)
   input_timeout_s: 0.5     # no input report for this long while deflected: fault
   max_consecutive_overruns: 5
 
