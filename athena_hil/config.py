@@ -1,7 +1,7 @@
 """Typed, validated robot configuration (``config/robot.yaml``).
 
 Every value is checked on load: type, finiteness, sign, list length and the
-relations between keys (seed Note 1: dt > T_S; T_S = u * t_s).  A bad file
+relations between keys (the paper's Note 1: dt > T_S; T_S = u * t_s).  A bad file
 raises :class:`ConfigError` naming the file, the key, what was found and what
 was expected.  Conditions that are legal but worth knowing (a level change
 that a_max cannot make within dt) are returned as warnings.
@@ -452,7 +452,7 @@ def _timing_from(source: str, t_s: float, T_S: float, dt: float, key: str) -> Ti
     if not dt > T_S:
         raise ConfigError(
             f"{source}: key 'timing.accel_time_s': found dt = {dt} s, expected dt > T_S = {T_S} s "
-            "(seed Note 1)")
+            "(the paper's Note 1)")
     n_accel = integer_ratio(dt, t_s)
     if n_accel is None:
         raise ConfigError(

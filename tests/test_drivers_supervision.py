@@ -101,7 +101,7 @@ def ramp(k, v=(20.0, -10.0, 0.2, 0.3)):
 
 
 # --------------------------------------------------------------------------- configuration
-@pytest.mark.parametrize("cfg", [CFG, CFG_SIGN], ids=["seed", "q2_sign_minus_1"])
+@pytest.mark.parametrize("cfg", [CFG, CFG_SIGN], ids=["default", "q2_sign_minus_1"])
 def test_supervision_objects_read_back_over_an_independent_client(cfg):
     drives, handle = start_simulated_system(cfg, initial_q=Q0)
     try:
