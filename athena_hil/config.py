@@ -171,7 +171,7 @@ class Section:
             raise self.error(name, value, f"a list of exactly {length} numbers")
         out = tuple(_as_number(self, f"{name}[{i}]", v, positive, False)
                     for i, v in enumerate(value))
-        if increasing and any(b <= a for a, b in zip(out, out[1:])):
+        if increasing and any(b <= a for a, b in zip(out, out[1:], strict=False)):
             raise self.error(name, value, "strictly increasing values")
         return out
 
@@ -483,7 +483,7 @@ def _parse_command(root: Section) -> CommandConfig:
         raise sec.error("breakpoints", list(breakpoints), "values in (0, 1]")
     staircase = _staircase(sec, "levels_mm_s", "a_max_mm_s2", breakpoints)
     hysteresis = sec.number("hysteresis", non_negative=True)
-    gaps = [b - a for a, b in zip((0.0,) + breakpoints, breakpoints)]
+    gaps = [b - a for a, b in zip((0.0,) + breakpoints, breakpoints, strict=False)]
     # A level is left downwards at |d| < breakpoint - hysteresis: that must stay above
     # the breakpoint below, or two levels would overlap.
     if hysteresis >= min(gaps):
@@ -869,7 +869,8 @@ def config_warnings(cfg: RobotConfig) -> list[str]:
             if enabled and plan.stretched:
                 out.append(
                     f"{cfg.source}: {name}: the change {v_from:g} -> {v_to:g} {unit} cannot be made "
-                    f"with a_max = {a_lim:g} and bounded jerk within dt = {dt:g} s (needs |dv| < {a_lim * dt:g} {unit}); "
+                    f"with a_max = {a_lim:g} and bounded jerk within dt = {dt:g} s "
+                    f"(needs |dv| < {a_lim * dt:g} {unit}); "
                     f"the smoother stretches that transition to {plan.ticks} ticks ({plan.duration_s:g} s)")
     from athena_hil.drivers.busload import WARN_FRACTION, config_bus_load
 
@@ -888,7 +889,7 @@ def level_transitions(st: Staircase) -> list[tuple[float, float, float]]:
 
     The limit of a transition is the larger a_max of its two levels (level 0 has none).
     """
-    signed = [(0.0, 0.0)] + [(s * v, a) for v, a in zip(st.levels, st.a_max) for s in (1, -1)]
+    signed = [(0.0, 0.0)] + [(s * v, a) for v, a in zip(st.levels, st.a_max, strict=True) for s in (1, -1)]
     return [(v0, v1, max(a0, a1)) for v0, a0 in signed for v1, a1 in signed if v0 != v1]
 
 

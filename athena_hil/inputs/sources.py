@@ -94,7 +94,7 @@ class InputSource(abc.ABC):
 
 def _same(a: Deflection, b: Deflection) -> bool:
     """Equal deflections, NaN equal to NaN (a replayed NaN is not a change every sample)."""
-    return all(x == y or (math.isnan(x) and math.isnan(y)) for x, y in zip(a, b))
+    return all(x == y or (math.isnan(x) and math.isnan(y)) for x, y in zip(a, b, strict=True))
 
 
 def _check_period(period_s: float) -> float:
@@ -139,7 +139,7 @@ class ScenarioInput(_Opened, InputSource):
         self._change_ticks: list[int] = []
         self._change_times_s: list[float] = []
         held = ZERO_DEFLECTION
-        for i, (event, tick) in enumerate(zip(scenario.events, self._event_ticks)):
+        for i, (event, tick) in enumerate(zip(scenario.events, self._event_ticks, strict=True)):
             if i + 1 < len(scenario.events) and self._event_ticks[i + 1] == tick:
                 continue
             if not _same(event.deflection, held):
@@ -495,7 +495,7 @@ def make_input(kind: str, *, scenario: str | None = None, cfg: Any,
             raise InputError(str(exc)) from None
         if kind == "scenario":
             return ScenarioInput(script, period_s)
-        from athena_hil.sim.hid import SimulatedSpaceMouseInput   # lazily: needs pyspacemouse
+        from athena_hil.sim.hid import SimulatedSpaceMouseInput  # lazily: needs pyspacemouse
 
         return SimulatedSpaceMouseInput(script, period_s=period_s,
                                         timeout_s=cfg.watchdog.input_timeout_s, faults=hid_faults)
