@@ -149,6 +149,7 @@ def test_table_lists_every_column_and_a_summary(tmp_path):
 
 
 @pytest.mark.fault_matrix
+@pytest.mark.slow
 def test_full_matrix_passes():
     rows = fm.run_matrix(CASES, CTX)
     failed = [(r.fault, r.failures) for r in rows if not r.passed]

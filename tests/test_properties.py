@@ -150,6 +150,7 @@ def _run(tmp: Path, evs, offset) -> Path:
     return out
 
 
+@pytest.mark.slow
 @settings(max_examples=9, deadline=None, derandomize=True, database=None,
           phases=(Phase.explicit, Phase.generate),     # a 2 s example is not worth shrinking
           suppress_health_check=[HealthCheck.too_slow])
@@ -215,8 +216,8 @@ def _narrow_cone(clearance_mm: float):
 def test_the_targets_handed_out_near_a_limit_are_the_ones_verified():
     """The creep rule (a scaled target below 5 % of the lowest level is rest) acts before the
     stop guarantee, never after it: in slides along a 5 degree cone, every tick whose targets
-    the guarantee checked hands out the targets it accepted (it used to zero a slow axis
-    after the check: grazing the cone then ended 4 um outside with no clearance)."""
+    the guarantee checked hands out the targets it accepted (zeroing a slow axis after the
+    check lets grazing the cone end 4 um outside with no clearance)."""
     import random
 
     from athena_hil.core.cycle import Cycle, CycleInput
@@ -253,8 +254,8 @@ def test_the_targets_handed_out_near_a_limit_are_the_ones_verified():
 
 
 def test_grazing_a_narrow_cone_without_clearance_never_leaves_it():
-    """The issue's case: with limit_clearance_mm 0 (ideal encoders: check-config refuses 0 with
-    real ones), slides along a 5 degree cone stay inside it (they ended 4 um outside)."""
+    """With limit_clearance_mm 0 (ideal encoders: check-config refuses 0 with real ones),
+    slides along a 5 degree cone stay inside it (a creep rule after the check: 4 um out)."""
     import numpy as np
 
     from athena_hil.core.cycle import Cycle, CycleInput
@@ -278,9 +279,9 @@ def test_grazing_a_narrow_cone_without_clearance_never_leaves_it():
 
 def test_check_config_refuses_encoders_too_coarse_for_the_clearance(tmp_path, capsys):
     """Rounding the setpoints to whole counts moves the tip; with 1 count/mm on q1 and q2 the
-    counts on the bus were 0.52 mm outside box.z_max while the tip was 0.58 mm inside.
-    check-config now refuses a resolution whose Jacobian bound over the workspace is not
-    below the clearance, and prints the bound of one it accepts."""
+    counts on the bus can be 0.52 mm outside box.z_max with the tip 0.58 mm inside.
+    check-config refuses a resolution whose Jacobian bound over the workspace is not below
+    the clearance, and prints the bound of one it accepts."""
     import json
 
     from athena_hil.cli.main import EXIT_USAGE_ERROR, main
