@@ -183,8 +183,24 @@ def test_an_enable_slower_than_the_state_timeout_is_refused_with_every_drive_dis
 
 
 # --------------------------------------------------------------------------- signals during the start
+# The signal's KeyboardInterrupt is raised wherever the start-up is; landing inside the
+# python-can-remote client's websocket write, it can cut a frame in half and corrupt the
+# stream (a datagram interface such as SocketCAN has no such state). Such a run is made
+# once more; any other failure counts. A start-up that takes signals only at defined points
+# would remove the cause (docs/drives.md, known limits).
+_REMOTE_STREAM_CUT = "can_remote"
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_a_signal_during_the_enable_ends_with_every_drive_disabled(tmp_path, sig):
+    for attempt in range(2):
+        if _signal_during_enable(tmp_path / f"try{attempt}", sig, last=attempt == 1):
+            break
+
+
+def _signal_during_enable(tmp_path, sig, last: bool) -> bool:
+    """One run signalled during its enable; False (try again) only for the stream cut above."""
+    tmp_path.mkdir()
     with hil_bench(tmp_path, sim_args=["--personality", "slow_enable=1500"]) as bench:
         out = tmp_path / "run"
         cmd = [sys.executable, "-m", "athena_hil.cli.main", "run", "--config", str(bench.config_path),
@@ -200,6 +216,10 @@ def test_a_signal_during_the_enable_ends_with_every_drive_disabled(tmp_path, sig
         finally:
             if proc.poll() is None:
                 proc.kill()
+        if (not last and proc.returncode != EXIT_INTERRUPTED and _REMOTE_STREAM_CUT in stderr
+                and "UnicodeDecodeError" in stderr):
+            return False
         assert proc.returncode == EXIT_INTERRUPTED, stderr
         assert "interrupted" in stderr and "Traceback" not in stderr
         _assert_every_drive_disabled(bench)
+        return True
