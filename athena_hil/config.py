@@ -815,13 +815,65 @@ def _window_tip_effect_mm(geometry: Geometry, kinematics: KinematicsConfig, l_in
 
 def setpoint_resolution_tip_mm(cfg: RobotConfig) -> float:
     """The most that rounding the q1..q3 setpoints to whole encoder counts (half a count each,
-    drives.axes counts_per_unit) moves the tip: the Jacobian bound over the workspace of
-    :func:`window_tip_effect_mm`.  q4 turns the instrument about its axis: no tip motion."""
-    ws = cfg.limits.workspace
+    drives.axes counts_per_unit) moves the tip: max of sum_j |dX/dq_j| / (2 counts_per_unit_j)
+    over the grid of :func:`window_tip_effect_mm`, on the tips the watchdog lets the tip
+    reach: reachable with watchdog.kinematic_margin_mm around, and |det A| normalised at
+    least watchdog.det_stop (below it the robot stops; A^-1 grows without bound toward
+    det A = 0).  q4 turns the instrument about its axis: no tip motion."""
+    ws, wd = cfg.limits.workspace, cfg.watchdog
     half_counts = tuple(0.5 / axis.counts_per_unit for axis in cfg.drives.axes[:3])
-    return _window_tip_effect_mm(cfg.geometry, cfg.kinematics, ws.l_ins_mm, ws.cone_axis,
-                                 ws.cone_half_angle_rad, ws.box_mm, half_counts,
-                                 cfg.watchdog.kinematic_margin_mm)
+    return _setpoint_resolution_tip_mm(cfg.geometry, cfg.kinematics, ws.l_ins_mm, ws.cone_axis,
+                                       ws.cone_half_angle_rad, ws.box_mm, half_counts,
+                                       wd.kinematic_margin_mm, wd.det_stop)
+
+
+@functools.lru_cache(maxsize=16)
+def _setpoint_resolution_tip_mm(geometry: Geometry, kinematics: KinematicsConfig, l_ins_mm, cone_axis,
+                                half_angle_rad: float, box_mm, half_counts, kinematic_margin_mm: float,
+                                det_stop: float) -> float:
+    # Imported here: the kinematics import this module.
+    import numpy as np
+
+    from athena_hil.core.kinematics import Kinematics
+
+    kin = Kinematics(geometry, kinematics)
+    tips = _workspace_grid(l_ins_mm, cone_axis, half_angle_rad, box_mm)
+    ok = kin.reachable(tips) if len(tips) else np.zeros(0, dtype=bool)
+    for d in itertools.product((-1.0, 0.0, 1.0), repeat=3):
+        if any(d) and len(tips):
+            ok &= kin.reachable(tips + kinematic_margin_mm * np.array(d) / np.linalg.norm(d))
+    tips = tips[ok]
+    if len(tips):
+        tips = tips[np.abs(kin.det_a(tips)) * kinematics.q3_row_length_mm >= det_stop]
+    if not len(tips):
+        return 0.0
+    d = np.linalg.inv(kin.jacobian(tips))
+    return float((np.linalg.norm(d, axis=-2) * np.array(half_counts)).sum(-1).max())
+
+
+def _workspace_grid(l_ins_mm, cone_axis, half_angle_rad: float, box_mm):
+    """The grid of tips :func:`window_tip_effect_mm` takes: 13 points per box edge, or over the
+    cone and l_ins shell without a box; only those inside the l_ins range and the cone."""
+    import numpy as np
+
+    n = 13
+    if box_mm is not None:
+        axes = [np.linspace(lo, hi, n) for lo, hi in box_mm]
+        tips = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    else:
+        a = np.array(cone_axis)
+        u = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+        u /= np.linalg.norm(u)
+        w = np.cross(a, u)
+        l, th, ph = np.meshgrid(np.linspace(*l_ins_mm, n), np.linspace(0.0, half_angle_rad, n),
+                                np.linspace(0.0, 2.0 * math.pi, 4 * n, endpoint=False), indexing="ij")
+        radial = (np.cos(th)[..., None] * a + np.sin(th)[..., None]
+                  * (np.cos(ph)[..., None] * u + np.sin(ph)[..., None] * w))
+        tips = (l[..., None] * radial).reshape(-1, 3)
+    length = np.linalg.norm(tips, axis=-1)
+    inside = ((length >= l_ins_mm[0] - 1e-9) & (length <= l_ins_mm[1] + 1e-9)
+              & (tips @ np.array(cone_axis) >= length * math.cos(half_angle_rad) - 1e-9))
+    return tips[inside]
 
 
 def check_setpoint_resolution(cfg: RobotConfig) -> None:
