@@ -8,9 +8,8 @@ stepped, with its watchdog), per Cartesian axis and for the twist channel,
   acceleration lasts at most dt / SETTLE_JERK_FACTOR, about one tick);
 - |a| <= the largest a_max of the staircase.
 
-The issue's cases first (each fails on the smoother that replanned every change over a fixed
-dt), then hypothesis over ten minutes of random deflections, oscillation at the input rate
-among them.
+The cases that a replan over a fixed dt at every change gets wrong first, then hypothesis
+over ten minutes of random deflections, oscillation at the input rate among them.
 """
 
 from __future__ import annotations
@@ -35,7 +34,7 @@ DT = CFG.timing.accel_time_s
 V_TOP = CFG.command.staircase.levels[-1]
 A_TOP = max(CFG.command.staircase.a_max)
 X0 = CFG.initial_tip_mm
-# The workspace opened (the issue's "box opened"): only the l_ins range and the cone, wide.
+# The workspace opened: no box, only the l_ins range and the cone, both wide.
 OPEN = dataclasses.replace(CFG, limits=dataclasses.replace(CFG.limits, workspace=dataclasses.replace(
     CFG.limits.workspace, box_mm=None, l_ins_mm=(100.0, 400.0), cone_half_angle_rad=1.0)))
 TWIST = dataclasses.replace(CFG, command=dataclasses.replace(CFG.command, twist_enabled=True))
@@ -94,12 +93,11 @@ def assert_no_uncommanded_motion(rec: Recorded, cfg: RobotConfig, start=X0, q4_r
     assert excess.max() <= 1e-9, (excess.max(), np.unravel_index(excess.argmax(), excess.shape))
 
 
-# --------------------------------------------------------------------- the issue's cases
+# --------------------------------------------------------------------- cases a fixed-dt replan gets wrong
 def test_a_zero_mean_hand_oscillation_does_not_walk_the_tip():
-    """y deflection +1, -1, -1, +1, ... one input sample each, 2.4 s: the tip walked 11.1 mm
-    (a replan over dt at every sample overshot); now it stays within v_top * dt of the
-    integral of the targets and comes to rest where that integral (0) is, give or take
-    a fraction of the lag."""
+    """y deflection +1, -1, -1, +1, ... one input sample each, 2.4 s (one replan over dt per
+    sample walks the tip 11.1 mm): the tip stays within v_top * dt of the integral of the
+    targets and comes to rest where that integral (0) is, give or take part of the lag."""
     pattern = (1.0, -1.0, -1.0, 1.0)
     rec = step(CFG, lambda n: (0.0, pattern[n % 4], 0.0, 0.0), 24, rest_ticks=100)
     assert_no_uncommanded_motion(rec, CFG)
@@ -109,8 +107,8 @@ def test_a_zero_mean_hand_oscillation_does_not_walk_the_tip():
 
 def test_a_reversal_the_watchdog_slows_never_exceeds_the_top_level():
     """-x from 8 mm inside box.x_max, +x 0.3 s later: the watchdog slows the reversal toward
-    x_max and every rescale replanned over dt from a = 55 mm/s^2, up to |vx| = 12.73 mm/s.
-    Now the acceleration is ramped out toward each new target: |vx| <= 10 and it rises only
+    x_max (replanned over dt from a = 55 mm/s^2 at every rescale, |vx| reaches 12.73 mm/s).
+    The acceleration is ramped out toward each new target: |vx| <= 10, and it rises only
     toward an allowed speed."""
     start = (CFG.limits.workspace.box_mm[0][1] - 8.0, X0[1], X0[2])
     rec = step(CFG, lambda n: (-1.0 if n < 3 else 1.0, 0.0, 0.0, 0.0), 60, start)
@@ -120,8 +118,9 @@ def test_a_reversal_the_watchdog_slows_never_exceeds_the_top_level():
 
 
 def test_a_twist_reversal_near_its_limit_never_exceeds_the_top_level():
-    """The twist channel did the same: 0.47 rad/s against a top level of 0.4 (q4 from 2.8 rad,
-    -twist then +twist at the first sample after it, toward q4_max = 3.1)."""
+    """The twist channel the same (0.47 rad/s against a top level of 0.4 with a replan over
+    dt at every rescale): q4 from 2.8 rad, -twist then +twist at the next sample, toward
+    q4_max = 3.1."""
     rec = step(TWIST, lambda n: (0.0, 0.0, 0.0, -1.0 if n < 1 else 1.0), 30, X0, 2.8)
     assert_no_uncommanded_motion(rec, TWIST, X0, 2.8)
     assert np.abs(rec.velocity[:, 3]).max() <= TWIST.command.twist.levels[-1] * (1 + 1e-12)
@@ -130,7 +129,7 @@ def test_a_twist_reversal_near_its_limit_never_exceeds_the_top_level():
 
 # --------------------------------------------------------------------- periodic input
 PATTERNS = {
-    "the issue's +1 -1 -1 +1": (1.0, -1.0, -1.0, 1.0),
+    "+1 -1 -1 +1 per sample": (1.0, -1.0, -1.0, 1.0),
     "asymmetric 10 against 2 x -5": (1.0, -0.3, -0.3),
     "levels and rests": (1.0, 1.0, -1.0, -1.0, 0.0, 0.0, 0.3, -0.3),
 }
@@ -139,9 +138,9 @@ PATTERNS = {
 @pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(PATTERNS))
 def test_a_zero_mean_periodic_deflection_moves_less_than_0_1_mm_per_minute(name):
-    """With the box opened (the issue: 121.8 mm in 20 s), three minutes of a zero-mean
-    periodic deflection on y: after the first minute (the tip settles into the pattern's
-    lag) the tip is where it was a minute before, at the same phase, within 0.1 mm."""
+    """With the box opened (one replan over dt per sample: 121.8 mm in 20 s), three minutes of
+    a zero-mean periodic deflection on y: after the first minute (the tip settles into the
+    pattern's lag) the tip is where it was a minute before, at the same phase, within 0.1 mm."""
     pattern = PATTERNS[name]
     per_minute = round(60.0 / (T_S * U * len(pattern))) * len(pattern)     # whole periods
     rec = step(OPEN, lambda n: (0.0, pattern[n % len(pattern)], 0.0, 0.0), 3 * per_minute)

@@ -106,14 +106,14 @@ def test_a_change_that_would_turn_v_around_settles_first(v0, a0, v1, a_max):
 
 
 def test_the_rescale_that_overshot_reaches_its_target_by_the_ramp():
-    """The issue's 12.73 mm/s: at v = 8.99, a = 54.7 (the reversal toward 10) the watchdog
-    asks for 9.992; one trapezoid over dt went up to 12.7.  Now a is ramped out and v
-    arrives at 9.992 exactly, never above."""
+    """At v = 8.99, a = 54.7 (a reversal toward 10) the watchdog asks for 9.992: one trapezoid
+    over dt would go on up to 12.7 mm/s.  a is ramped out and v arrives at 9.992 exactly,
+    never above."""
     plan = plan_transition(8.99, 54.7, 9.992, 60.0, N_DT, T_S)
     assert len([p for p in plan.pieces if p.jerk != 0.0]) == 1
     assert max(plan.state_at(k * T_S).v for k in range(plan.ticks + 1)) == pytest.approx(9.992)
-    old = 8.99 + 54.7 ** 2 / (2 * 960.0)     # the 4 a_lim/dt jerk of the plans before: 10.55
-    assert old > 10.0
+    ramped_at_4 = 8.99 + 54.7 ** 2 / (2 * 960.0)     # ramped out at 4 a_lim / dt: past 10
+    assert ramped_at_4 > 10.0
 
 
 def test_eq8_reduces_to_eq7_at_zero_a0():
