@@ -90,9 +90,13 @@ def test_brief_run_gives_every_figure_and_leaves_nothing_running(tmp_path):
     assert "-i10000" in ct["command"] and ct["samples"] >= 200
     for key in ("wake_p99_us", "sync_jitter_p99_us", "compute_p99_us"):
         assert isinstance(r[key], float) and r[key] >= 0, (key, r[key])
-    assert isinstance(ct["p99_us"], int) and ct["p99_us"] > 0
-    assert r["wake_ratio"] == round(r["wake_p99_us"] / ct["p99_us"], 2)
-    assert r["sync_jitter_ratio"] == round(r["sync_jitter_p99_us"] / ct["p99_us"], 2)
+    if isinstance(ct["p99_us"], str):
+        # cyclictest's p99 fell among the histogram's overflows (a stalled machine): no ratio.
+        assert ct["p99_us"].startswith("> ") and r["wake_ratio"] is None, (ct, r["wake_ratio"])
+    else:
+        assert isinstance(ct["p99_us"], int) and ct["p99_us"] > 0
+        assert r["wake_ratio"] == round(r["wake_p99_us"] / ct["p99_us"], 2)
+        assert r["sync_jitter_ratio"] == round(r["sync_jitter_p99_us"] / ct["p99_us"], 2)
     # the run is the tool's own, in its own directory, and its statistics agree with stats
     assert Path(r["run_dir"]) == out / "run" and (out / "run" / "can.log").is_file()
     from athena_hil.analysis.stats import analyse_run
