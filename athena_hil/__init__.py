@@ -14,7 +14,8 @@ The signal chain, and where each part lives::
 
 ``config`` (and ``derived``) load, validate and describe a robot file; every part may
 import them.  The core imports only ``config`` and the drive events; the shell composes
-the core with inputs and drivers; nothing but the CLI and the harnesses imports ``sim``.
+the core with inputs and drivers, and takes the simulated HID device from ``sim`` for a
+``--sim`` run; no other part imports ``sim``.
 """
 
 __version__ = "0.1.0"

@@ -463,7 +463,8 @@ class ReplayInput(_Opened, InputSource):
 def make_input(kind: str, *, scenario: str | None = None, cfg: Any,
                replay: str | Path | None = None,
                device_factory: Callable[[], Any] | None = None,
-               hid_faults: tuple = ()) -> InputSource:
+               hid_faults: tuple = (),
+               simulated_source: Callable[..., InputSource] | None = None) -> InputSource:
     """Build the input source ``kind`` ('spacemouse' | 'scenario' | 'replay' | 'sim-spacemouse')
     from the config.
 
@@ -472,7 +473,9 @@ def make_input(kind: str, *, scenario: str | None = None, cfg: Any,
     ``cfg.timing.setpoint_period_s``; the space-mouse timeout is
     ``cfg.watchdog.input_timeout_s``.  The space mouse is opened by ``open()``,
     not here.  'sim-spacemouse' plays the scenario as the HID reports of a simulated
-    device through the real space-mouse path (``athena_hil.sim.hid``), with ``hid_faults``.
+    device through the real space-mouse path, with ``hid_faults``: the caller passes that
+    source's class as ``simulated_source`` (``athena_hil.sim.hid.SimulatedSpaceMouseInput``;
+    a simulation imports what it simulates, never the reverse).
     """
     if kind not in INPUT_KINDS:
         raise InputError(f"unknown input {kind!r}: expected one of {', '.join(INPUT_KINDS)}")
@@ -495,10 +498,11 @@ def make_input(kind: str, *, scenario: str | None = None, cfg: Any,
             raise InputError(str(exc)) from None
         if kind == "scenario":
             return ScenarioInput(script, period_s)
-        from athena_hil.sim.hid import SimulatedSpaceMouseInput  # lazily: needs pyspacemouse
-
-        return SimulatedSpaceMouseInput(script, period_s=period_s,
-                                        timeout_s=cfg.watchdog.input_timeout_s, faults=hid_faults)
+        if simulated_source is None:
+            raise InputError("input 'sim-spacemouse' needs the simulated device's source "
+                             "(athena_hil.sim.hid.SimulatedSpaceMouseInput) from its caller")
+        return simulated_source(script, period_s=period_s,
+                                timeout_s=cfg.watchdog.input_timeout_s, faults=hid_faults)
     if replay is None:
         raise InputError(f"input 'replay' needs the directory of a recorded run "
                          f"(the one holding {REPLAY_FILE_NAME})")

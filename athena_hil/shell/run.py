@@ -238,9 +238,14 @@ def _make_input(args, cfg: RobotConfig, hid_faults=()) -> InputSource:
     if kind == "sim-spacemouse" and not args.sim:
         raise RunError("--input sim-spacemouse needs --sim: a simulated hand drives only "
                        "simulated drives")
+    simulated = None
+    if kind == "sim-spacemouse":
+        from athena_hil.sim.hid import SimulatedSpaceMouseInput  # lazily: needs pyspacemouse
+        simulated = SimulatedSpaceMouseInput
     try:
         return make_input(kind, scenario=args.scenario, cfg=cfg,
-                          replay=Path(args.replay) if args.replay else None, hid_faults=hid_faults)
+                          replay=Path(args.replay) if args.replay else None, hid_faults=hid_faults,
+                          simulated_source=simulated)
     except (InputError, ScenarioError) as exc:
         raise RunError(str(exc)) from None
 
