@@ -781,25 +781,8 @@ def _window_tip_effect_mm(geometry: Geometry, kinematics: KinematicsConfig, l_in
 
     from athena_hil.core.kinematics import Kinematics
 
-    n = 13
-    if box_mm is not None:
-        axes = [np.linspace(lo, hi, n) for lo, hi in box_mm]
-        tips = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-    else:
-        a = np.array(cone_axis)
-        u = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
-        u /= np.linalg.norm(u)
-        w = np.cross(a, u)
-        l, th, ph = np.meshgrid(np.linspace(*l_ins_mm, n), np.linspace(0.0, half_angle_rad, n),
-                                np.linspace(0.0, 2.0 * math.pi, 4 * n, endpoint=False), indexing="ij")
-        radial = (np.cos(th)[..., None] * a + np.sin(th)[..., None]
-                  * (np.cos(ph)[..., None] * u + np.sin(ph)[..., None] * w))
-        tips = (l[..., None] * radial).reshape(-1, 3)
-    l = np.linalg.norm(tips, axis=-1)
-    inside = ((l >= l_ins_mm[0] - 1e-9) & (l <= l_ins_mm[1] + 1e-9)
-              & (tips @ np.array(cone_axis) >= l * math.cos(half_angle_rad) - 1e-9))
+    tips = _workspace_grid(l_ins_mm, cone_axis, half_angle_rad, box_mm)
     kin = Kinematics(geometry, kinematics)
-    tips = tips[inside]
     if not len(tips):
         return 0.0
     ok = kin.reachable(tips)
