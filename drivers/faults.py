@@ -87,16 +87,21 @@ class FaultKind:
 
     def describe(self) -> str:
         """The kind's summary and, if it takes one, its parameter."""
-        param = (f"; =PARAM: {self.parameter.describe()}" if self.parameter is not None
-                 else "; no parameter")
-        return f"{self.summary}{param}"
+        return _describe(self.summary, self.parameter)
 
 
-def _kinds(*kinds: FaultKind) -> dict[str, FaultKind]:
+def _describe(summary: str, parameter: FaultParameter | None) -> str:
+    """A fault kind's or a personality's summary, and its parameter if it takes one."""
+    param = f"; =PARAM: {parameter.describe()}" if parameter is not None else "; no parameter"
+    return f"{summary}{param}"
+
+
+def _by_name(*kinds):
+    """The kinds (fault kinds or personalities) by their names, in the order given."""
     return {k.name: k for k in kinds}
 
 
-FAULT_KINDS: dict[str, FaultKind] = _kinds(
+FAULT_KINDS: dict[str, FaultKind] = _by_name(
     FaultKind("emcy", "the drive faults with an EMCY code",
               parameter=FaultParameter("the CiA 301 EMCY error code", "", 0x1000, 0xFFFF,
                                        EMCY_OVER_CURRENT, hex=True)),
@@ -306,16 +311,10 @@ class Personality:
     parameter: FaultParameter | None = None
 
     def describe(self) -> str:
-        param = (f"; =PARAM: {self.parameter.describe()}" if self.parameter is not None
-                 else "; no parameter")
-        return f"{self.summary}{param}"
+        return _describe(self.summary, self.parameter)
 
 
-def _personalities(*kinds: Personality) -> dict[str, Personality]:
-    return {k.name: k for k in kinds}
-
-
-PERSONALITIES: dict[str, Personality] = _personalities(
+PERSONALITIES: dict[str, Personality] = _by_name(
     Personality("boot_delay", "the drive stays silent in INITIALISATION this long after power-on "
                               "and after an NMT reset node, then sends its boot-up",
                 parameter=FaultParameter("the boot time", "ms", 1, 60_000, 2000)),
