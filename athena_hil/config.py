@@ -365,6 +365,31 @@ class LoopConfig:
     send_policy: SendPolicy = SendPolicy.DEADLINE
 
 
+#: CiA 402 homing methods (0x6098) a config may name: 1..14 (limit or home switch, then the
+#: index pulse), 17..30 (the same without the index pulse), 33/34 (index pulse only), 35 and 37
+#: (the current position is home; 35 is the older number of 37).
+HOMING_METHODS = (*range(1, 15), *range(17, 31), 33, 34, 35, 37)
+#: The methods that take the current position as home: they need no speeds.
+HOMING_AT_CURRENT_POSITION = (35, 37)
+
+
+@dataclass(frozen=True)
+class HomingConfig:
+    """``drives.axes[i].homing``: how a drive finds its zero (CiA 402 homing mode, 0x6060 = 6).
+    Lengths in the axis unit (mm or rad); ``None`` in :class:`AxisDrive` is ``homing: none``
+    (an absolute encoder: the drive's position is used as it is)."""
+    method: int                  # 0x6098
+    offset: float                # 0x607C home offset
+    speed_switch: float          # 0x6099:01 search for the switch, per s
+    speed_zero: float            # 0x6099:02 search for zero, per s
+    acceleration: float          # 0x609A, per s^2
+    timeout_s: float             # homing not attained within this is a failure
+
+    @property
+    def at_current_position(self) -> bool:
+        return self.method in HOMING_AT_CURRENT_POSITION
+
+
 @dataclass(frozen=True)
 class AxisDrive:
     name: str
@@ -372,6 +397,7 @@ class AxisDrive:
     counts_per_unit: float
     sign: int
     offset_counts: int
+    homing: HomingConfig | None = None          # None: absolute encoder, no homing
 
 
 @dataclass(frozen=True)
@@ -412,6 +438,7 @@ class SimulatorConfig:
     max_velocity: tuple[float, ...]
     max_acceleration: tuple[float, ...]
     bandwidth_hz: float
+    home_switch: tuple[float, ...] | None = None    # per axis, axis units; None: at 0
 
 
 @dataclass(frozen=True)
@@ -549,6 +576,31 @@ def _parse_identity(sec: Section) -> DriveIdentity:
     return DriveIdentity(*values)
 
 
+def _parse_homing(a: Section) -> HomingConfig | None:
+    """``homing: none`` or ``homing: {method, offset, speed_switch, speed_zero, acceleration,
+    timeout_s}``; the speeds and the acceleration may be left out for methods 35 and 37."""
+    raw = a.raw("homing", "none")
+    if raw == "none":
+        return None
+    if not isinstance(raw, dict):
+        raise a.error("homing", raw, "'none' (absolute encoder) or a mapping with a CiA 402 "
+                      "homing method: {method, offset, speed_switch, speed_zero, acceleration, timeout_s}")
+    h = a.section("homing")
+    method = h.integer("method")
+    if method not in HOMING_METHODS:
+        raise h.error("method", method, "a CiA 402 homing method (0x6098): 1..14, 17..30, 33, 34, "
+                      "35 or 37")
+    current = method in HOMING_AT_CURRENT_POSITION
+    speeds = dict(default=0.0) if current else {}
+    homing = HomingConfig(method, h.number("offset", default=0.0),
+                          h.number("speed_switch", positive=not current, non_negative=current, **speeds),
+                          h.number("speed_zero", positive=not current, non_negative=current, **speeds),
+                          h.number("acceleration", positive=not current, non_negative=current, **speeds),
+                          h.number("timeout_s", positive=True))
+    h.finish()
+    return homing
+
+
 def _parse_drives(root: Section) -> DrivesConfig:
     sec = root.section("drives")
     raw_axes = sec.raw("axes")
@@ -562,7 +614,8 @@ def _parse_drives(root: Section) -> DrivesConfig:
             raise a.error("name", name, f"'{AXIS_NAMES[i]}' (axes are listed q1..q4 in order)")
         axes.append(AxisDrive(name, a.integer("node_id", minimum=1),
                               a.number("counts_per_unit", positive=True),
-                              a.integer("sign", choices=(-1, 1)), a.integer("offset_counts")))
+                              a.integer("sign", choices=(-1, 1)), a.integer("offset_counts"),
+                              _parse_homing(a)))
         if not axes[-1].node_id <= 127:
             raise a.error("node_id", axes[-1].node_id, "a CANopen node id in 1..127")
         a.finish()
@@ -713,7 +766,8 @@ def parse_config(data: Any, source: str = "<config>") -> RobotConfig:
     s = root.section("simulator")
     simulator = SimulatorConfig(s.numbers("max_velocity", 4, positive=True),
                                 s.numbers("max_acceleration", 4, positive=True),
-                                s.number("bandwidth_hz", positive=True))
+                                s.number("bandwidth_hz", positive=True),
+                                s.numbers("home_switch", 4) if s.has("home_switch") else None)
     s.finish()
     root.finish()
 
