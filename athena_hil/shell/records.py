@@ -77,39 +77,39 @@ class TrajectoryRow(NamedTuple):
         """The row of one cycle: ``state`` the watchdog's state at its end, ``q_held`` the
         setpoint the drives hold after it (the one sent, or the last one when nothing was
         sent), ``deflection`` the input sample in force."""
-        out, js, tg, m = result.output, result.joint_state, result.targets.targets, result.measured
+        out, js, tg = result.output, result.joint_state, result.targets.targets
         if js is None:
             dq1 = dq2 = dq3 = ddq1 = ddq2 = ddq3 = det = det_n = _NAN
         else:
             dq1, dq2, dq3 = js.dq1_mm_s, js.dq2_mm_s, js.dq3_rad_s
             ddq1, ddq2, ddq3 = js.ddq1_mm_s2, js.ddq2_mm_s2, js.ddq3_rad_s2
             det, det_n = js.det_A, js.det_A_normalised
+        # Positional, in the order of the fields: a row by keyword costs twice as much
+        # (2.3 against 1.1 us, once per cycle); tests/test_records.py checks the order.
         return cls(
-            time_s=time_s, x_mm=out.x_mm, y_mm=out.y_mm, z_mm=out.z_mm,
-            vx_mm_s=out.vx_mm_s, vy_mm_s=out.vy_mm_s, vz_mm_s=out.vz_mm_s,
-            ax_mm_s2=out.ax_mm_s2, ay_mm_s2=out.ay_mm_s2, az_mm_s2=out.az_mm_s2,
-            q1_mm=q_held[0], q2_mm=q_held[1], q3_rad=q_held[2], q4_rad=q_held[3],
-            dq1_mm_s=dq1, dq2_mm_s=dq2, dq3_rad_s=dq3,
-            ddq1_mm_s2=ddq1, ddq2_mm_s2=ddq2, ddq3_rad_s2=ddq3, det_A=det,
-            scale=result.targets.scale, state=state.name, tick=result.tick,
-            dq4_rad_s=out.dq4_rad_s, ddq4_rad_s2=out.ddq4_rad_s2, det_A_normalised=det_n,
-            sent=int(sent), input_sampled=int(result.sampled),
-            in_x=deflection[0], in_y=deflection[1], in_z=deflection[2], in_twist=deflection[3],
-            target_vx_mm_s=tg[0][0], target_vy_mm_s=tg[1][0], target_vz_mm_s=tg[2][0],
-            **_measured_columns(m))
+            time_s, out.x_mm, out.y_mm, out.z_mm,
+            out.vx_mm_s, out.vy_mm_s, out.vz_mm_s,
+            out.ax_mm_s2, out.ay_mm_s2, out.az_mm_s2,
+            q_held[0], q_held[1], q_held[2], q_held[3],
+            dq1, dq2, dq3, ddq1, ddq2, ddq3, det,
+            result.targets.scale, state.name, result.tick,
+            out.dq4_rad_s, out.ddq4_rad_s2, det_n,
+            int(sent), int(result.sampled),
+            deflection[0], deflection[1], deflection[2], deflection[3],
+            tg[0][0], tg[1][0], tg[2][0],
+            *_measured_columns(result.measured))
 
 
-def _measured_columns(m: MeasuredPose | None) -> dict:
+def _measured_columns(m: MeasuredPose | None) -> tuple:
+    """mq1_mm..mq4_rad, mx_mm..mz_mm, tip_deviation_mm, feedback_tick of a measured pose."""
     if m is None:
         return _NO_FEEDBACK
     mx, my, mz = m.tip_mm if m.tip_mm is not None else _NAN3
-    return dict(mq1_mm=m.q[0], mq2_mm=m.q[1], mq3_rad=m.q[2], mq4_rad=m.q[3], mx_mm=mx, my_mm=my,
-                mz_mm=mz, tip_deviation_mm=m.deviation_mm, feedback_tick=m.feedback_tick)
+    return (*m.q, mx, my, mz, m.deviation_mm, m.feedback_tick)
 
 
 _NAN3 = (_NAN, _NAN, _NAN)
-_NO_FEEDBACK = dict(mq1_mm=_NAN, mq2_mm=_NAN, mq3_rad=_NAN, mq4_rad=_NAN, mx_mm=_NAN, my_mm=_NAN,
-                    mz_mm=_NAN, tip_deviation_mm=_NAN, feedback_tick=-1)
+_NO_FEEDBACK = (_NAN, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, -1)
 
 
 class TimingRow(NamedTuple):

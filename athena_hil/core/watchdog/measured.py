@@ -352,6 +352,8 @@ class SingleDriveGuard:
         self._workspace_into = workspace_into
         self._names = tuple(names)
         self._m = [0.0] * len(names)
+        self._gain_of: tuple[Tip, Tip, Tip] | None = None   # the A that _gain was taken from
+        self._gain = 0.0
         self._axis = ws.cone_axis
         self._sin, self._cos = math.sin(ws.cone_half_angle_rad), math.cos(ws.cone_half_angle_rad)
 
@@ -381,10 +383,14 @@ class SingleDriveGuard:
         m = self._m
         self._workspace_into(m, *tip)
         # |T + D_j (A_j . T)| <= |T| (1 + |D_j| |A_j|): a limit farther than that for the
-        # reaction time cannot be reached (most ticks: every limit).
-        gain = max(math.sqrt(inv[0][j] ** 2 + inv[1][j] ** 2 + inv[2][j] ** 2)
-                   * math.sqrt(a[j][0] ** 2 + a[j][1] ** 2 + a[j][2] ** 2) for j in range(3))
-        reach = self._undetected_mm + self.reaction_s * speed * (1.0 + gain)
+        # reaction time cannot be reached (most ticks: every limit).  The gain is kept with
+        # the A it was taken from: A changes only when the solver refreshes it, and the
+        # gain costs 2.5 us, most of this check on a tick far from every limit.
+        if a is not self._gain_of:
+            self._gain_of = a
+            self._gain = max(math.sqrt(inv[0][j] ** 2 + inv[1][j] ** 2 + inv[2][j] ** 2)
+                             * math.sqrt(a[j][0] ** 2 + a[j][1] ** 2 + a[j][2] ** 2) for j in range(3))
+        reach = self._undetected_mm + self.reaction_s * speed * (1.0 + self._gain)
         near = [b for b in range(len(self._names)) if m[b] < reach]
         if not near:
             return None
