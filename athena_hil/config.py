@@ -25,7 +25,6 @@ import yaml
 CONFIG_DIR = Path(str(importlib.resources.files("athena_hil.defaults")))
 DEFAULT_CONFIG_PATH = CONFIG_DIR / "robot.yaml"
 
-AXIS_NAMES = ("q1", "q2", "q3", "q4")
 # Integer-multiple checks tolerate this relative float error (0.1 / 0.01 = 9.999...).
 _RATIO_TOLERANCE = 1e-9
 
@@ -188,6 +187,25 @@ class Section:
                 f"{self.source}: unknown key '{self.path(unknown[0])}'"
                 f", expected one of the known keys here: {', '.join(sorted(self._used))}"
             )
+
+
+# The drives and the bus live in their own module; their names are re-exported here.
+from athena_hil.drives_config import (  # noqa: E402  (it imports ConfigError and Section above)
+    AXIS_NAMES,
+    HOMING_AT_CURRENT_POSITION,
+    HOMING_METHODS,
+    AxisDrive,
+    BusConfig,
+    DriveIdentity,
+    DrivesConfig,
+    HomingConfig,
+    PdoMap,
+    PdoObject,
+    SdoSetting,
+    bus_warnings,
+    parse_bus,
+    parse_drives,
+)
 
 
 def describe_value(value: Any) -> str:
@@ -365,74 +383,6 @@ class LoopConfig:
     send_policy: SendPolicy = SendPolicy.DEADLINE
 
 
-#: CiA 402 homing methods (0x6098) a config may name: 1..14 (limit or home switch, then the
-#: index pulse), 17..30 (the same without the index pulse), 33/34 (index pulse only), 35 and 37
-#: (the current position is home; 35 is the older number of 37).
-HOMING_METHODS = (*range(1, 15), *range(17, 31), 33, 34, 35, 37)
-#: The methods that take the current position as home: they need no speeds.
-HOMING_AT_CURRENT_POSITION = (35, 37)
-
-
-@dataclass(frozen=True)
-class HomingConfig:
-    """``drives.axes[i].homing``: how a drive finds its zero (CiA 402 homing mode, 0x6060 = 6).
-    Lengths in the axis unit (mm or rad); ``None`` in :class:`AxisDrive` is ``homing: none``
-    (an absolute encoder: the drive's position is used as it is)."""
-    method: int                  # 0x6098
-    offset: float                # 0x607C home offset
-    speed_switch: float          # 0x6099:01 search for the switch, per s
-    speed_zero: float            # 0x6099:02 search for zero, per s
-    acceleration: float          # 0x609A, per s^2
-    timeout_s: float             # homing not attained within this is a failure
-
-    @property
-    def at_current_position(self) -> bool:
-        return self.method in HOMING_AT_CURRENT_POSITION
-
-
-@dataclass(frozen=True)
-class AxisDrive:
-    name: str
-    node_id: int
-    counts_per_unit: float
-    sign: int
-    offset_counts: int
-    homing: HomingConfig | None = None          # None: absolute encoder, no homing
-
-
-@dataclass(frozen=True)
-class DriveIdentity:
-    """``drives.identity``: what every drive must report in 0x1018 (identity object)."""
-    vendor_id: int              # 0x1018:01
-    product_code: int           # 0x1018:02
-
-
-@dataclass(frozen=True)
-class DrivesConfig:
-    feedback_period_s: float
-    heartbeat_producer_s: float
-    following_error_window: tuple[float, ...]   # axis units
-    velocity_feedforward: bool
-    sdo_timeout_s: float
-    state_timeout_s: float
-    axes: tuple[AxisDrive, ...]
-    velocity_feedback: bool = False             # TPDO2: 0x606C velocity actual
-    master_node_id: int = 0x7E                  # the master's heartbeat is 0x700 + this
-    master_heartbeat_timeout_s: float = 0.3     # 0x1016 consumer time in each drive
-    boot_timeout_s: float = 5.0                 # wait this long for every node's boot-up or SDO answer
-    sdo_retries: int = 2                        # an SDO transfer without an answer is repeated this often
-    fault_reset_on_start: bool = False          # reset a drive found in FAULT at start (as run --fault-reset)
-    demand_latency_syncs: int = 1               # SYNCs from a target to the feedback that follows it
-    identity: DriveIdentity | None = None       # 0x1018 vendor and product every drive must report
-
-
-@dataclass(frozen=True)
-class BusConfig:
-    interface: str
-    channel: str
-    bitrate: int
-
-
 @dataclass(frozen=True)
 class SimulatorConfig:
     max_velocity: tuple[float, ...]
@@ -556,112 +506,6 @@ def _parse_limits(root: Section) -> Limits:
     return Limits(placeholder, joints, workspace)
 
 
-#: drives.state_timeout_s when the key is missing: a CiA 402 transition of a real drive
-#: (commutation finding, brake release) may take a good part of a second.
-DEFAULT_STATE_TIMEOUT_S = 2.0
-MAX_SDO_RETRIES = 10
-MAX_DEMAND_LATENCY_SYNCS = 32
-
-
-def _parse_identity(sec: Section) -> DriveIdentity:
-    """``drives.identity: {vendor_id, product_code}`` (0x1018:01 and :02, unsigned 32 bit)."""
-    ident = sec.section("identity")
-    values = []
-    for name in ("vendor_id", "product_code"):
-        value = ident.integer(name, minimum=0)
-        if value > 0xFFFFFFFF:
-            raise ident.error(name, value, "an unsigned 32-bit integer (0..0xFFFFFFFF)")
-        values.append(value)
-    ident.finish()
-    return DriveIdentity(*values)
-
-
-def _parse_homing(a: Section) -> HomingConfig | None:
-    """``homing: none`` or ``homing: {method, offset, speed_switch, speed_zero, acceleration,
-    timeout_s}``; the speeds and the acceleration may be left out for methods 35 and 37."""
-    raw = a.raw("homing", "none")
-    if raw == "none":
-        return None
-    if not isinstance(raw, dict):
-        raise a.error("homing", raw, "'none' (absolute encoder) or a mapping with a CiA 402 "
-                      "homing method: {method, offset, speed_switch, speed_zero, acceleration, timeout_s}")
-    h = a.section("homing")
-    method = h.integer("method")
-    if method not in HOMING_METHODS:
-        raise h.error("method", method, "a CiA 402 homing method (0x6098): 1..14, 17..30, 33, 34, "
-                      "35 or 37")
-    current = method in HOMING_AT_CURRENT_POSITION
-    speeds = dict(default=0.0) if current else {}
-    homing = HomingConfig(method, h.number("offset", default=0.0),
-                          h.number("speed_switch", positive=not current, non_negative=current, **speeds),
-                          h.number("speed_zero", positive=not current, non_negative=current, **speeds),
-                          h.number("acceleration", positive=not current, non_negative=current, **speeds),
-                          h.number("timeout_s", positive=True))
-    h.finish()
-    return homing
-
-
-def _parse_drives(root: Section) -> DrivesConfig:
-    sec = root.section("drives")
-    raw_axes = sec.raw("axes")
-    if not isinstance(raw_axes, list) or len(raw_axes) != len(AXIS_NAMES):
-        raise sec.error("axes", raw_axes, f"a list of exactly {len(AXIS_NAMES)} axes (q1..q4)")
-    axes = []
-    for i, item in enumerate(raw_axes):
-        a = Section(sec.source, f"{sec.path('axes')}[{i}]", item)
-        name = a.string("name")
-        if name != AXIS_NAMES[i]:
-            raise a.error("name", name, f"'{AXIS_NAMES[i]}' (axes are listed q1..q4 in order)")
-        axes.append(AxisDrive(name, a.integer("node_id", minimum=1),
-                              a.number("counts_per_unit", positive=True),
-                              a.integer("sign", choices=(-1, 1)), a.integer("offset_counts"),
-                              _parse_homing(a)))
-        if not axes[-1].node_id <= 127:
-            raise a.error("node_id", axes[-1].node_id, "a CANopen node id in 1..127")
-        a.finish()
-    ids = [ax.node_id for ax in axes]
-    if len(set(ids)) != len(ids):
-        raise sec.error("axes", ids, "distinct node ids")
-    drives = DrivesConfig(
-        sec.number("feedback_period_s", positive=True),
-        sec.number("heartbeat_producer_s", positive=True),
-        sec.numbers("following_error_window", 4, positive=True),
-        sec.boolean("velocity_feedforward"),
-        sec.number("sdo_timeout_s", positive=True),
-        sec.number("state_timeout_s", positive=True, default=DEFAULT_STATE_TIMEOUT_S),
-        tuple(axes),
-        sec.boolean("velocity_feedback", default=False),
-        sec.integer("master_node_id", minimum=1, default=0x7E),
-        sec.number("master_heartbeat_timeout_s", positive=True,    # default: 3 beats, in ms
-                   default=round(3000 * sec.number("heartbeat_producer_s", positive=True)) / 1000),
-        sec.number("boot_timeout_s", positive=True, default=DrivesConfig.boot_timeout_s),
-        sec.integer("sdo_retries", minimum=0, default=DrivesConfig.sdo_retries),
-        sec.boolean("fault_reset_on_start", default=DrivesConfig.fault_reset_on_start),
-        sec.integer("demand_latency_syncs", minimum=0, default=DrivesConfig.demand_latency_syncs),
-        _parse_identity(sec) if sec.has("identity") else None)
-    if drives.sdo_retries > MAX_SDO_RETRIES:
-        raise sec.error("sdo_retries", drives.sdo_retries, f"an integer in 0..{MAX_SDO_RETRIES}")
-    if drives.demand_latency_syncs > MAX_DEMAND_LATENCY_SYNCS:
-        raise sec.error("demand_latency_syncs", drives.demand_latency_syncs,
-                        f"an integer in 0..{MAX_DEMAND_LATENCY_SYNCS} (SYNCs from a target to "
-                        "the feedback position that follows it)")
-    # The drives supervise the master by its heartbeat (0x1016): its node id must be free,
-    # and the consumer time a whole number of ms (0x1016 bits 0..15) above the producer time.
-    if drives.master_node_id > 127 or drives.master_node_id in ids:
-        raise sec.error("master_node_id", drives.master_node_id,
-                        f"a CANopen node id in 1..127 not used by the axes (they use {ids})")
-    timeout_ms = drives.master_heartbeat_timeout_s * 1000
-    if not drives.master_heartbeat_timeout_s > drives.heartbeat_producer_s:
-        raise sec.error("master_heartbeat_timeout_s", drives.master_heartbeat_timeout_s,
-                        f"more than drives.heartbeat_producer_s ({drives.heartbeat_producer_s} s), "
-                        "the master's heartbeat period")
-    if abs(timeout_ms - round(timeout_ms)) > 1e-6 or round(timeout_ms) > 0xFFFF:
-        raise sec.error("master_heartbeat_timeout_s", drives.master_heartbeat_timeout_s,
-                        "a whole number of ms up to 65.535 s (0x1016 consumer time)")
-    sec.finish()
-    return drives
-
-
 _REALTIME_MODES = {"auto": RealtimeMode.AUTO, True: RealtimeMode.ON, False: RealtimeMode.OFF,
                    "true": RealtimeMode.ON, "false": RealtimeMode.OFF}
 
@@ -698,6 +542,13 @@ def _parse_realtime(rt: Section) -> RealtimeConfig:
                            "recorder's writer must never preempt what the cycle waits for")
     rt.finish()
     return realtime
+
+
+def _config_dir(source: str) -> Path:
+    """The folder that relative paths in a config (``eds:``) start from: the file's own, or
+    the current directory for a config that is not a file."""
+    path = Path(source)
+    return path.parent if path.is_file() else Path.cwd()
 
 
 def parse_config(data: Any, source: str = "<config>") -> RobotConfig:
@@ -757,11 +608,8 @@ def parse_config(data: Any, source: str = "<config>") -> RobotConfig:
                        f"less than the setpoint period t_s = {timing.setpoint_period_s} s")
     lp.finish()
 
-    drives = _parse_drives(root)
-
-    b = root.section("bus")
-    bus = BusConfig(b.string("interface"), str(b.raw("channel")), b.integer("bitrate", minimum=1))
-    b.finish()
+    drives = parse_drives(root, _config_dir(source))
+    bus = parse_bus(root)
 
     s = root.section("simulator")
     simulator = SimulatorConfig(s.numbers("max_velocity", 4, positive=True),
@@ -967,6 +815,7 @@ def config_warnings(cfg: RobotConfig) -> list[str]:
     if load.fraction > WARN_FRACTION:
         out.append(f"{cfg.source}: bus: the cyclic CAN traffic needs {load.describe()}, "
                    f"above {WARN_FRACTION:.0%}: little room for SDO, EMCY and retransmissions")
+    out += bus_warnings(cfg.source, cfg.bus)
     if cfg.limits.placeholder:
         out.append(f"{cfg.source}: limits.placeholder is true: the joint and workspace limits are "
                    "placeholders, not the real robot's")
