@@ -147,14 +147,23 @@ from .faults import (
     format_fault,
     format_personality,
 )
+from .simhoming import SIM_HOMING_METHODS, HomingParameters, SimHoming
 from .states import (
     CW_BIT_ENABLE_OPERATION,
     CW_BIT_ENABLE_VOLTAGE,
     CW_BIT_FAULT_RESET,
+    CW_BIT_HALT,
+    CW_BIT_HOMING_START,
     CW_BIT_QUICK_STOP,
     CW_BIT_SWITCH_ON,
+    MODE_HOMING,
+    OD_HOME_OFFSET,
+    OD_HOMING_ACCELERATION,
+    OD_HOMING_METHOD,
+    OD_HOMING_SPEEDS,
     REPORTED_STATUSWORD,
     SW_FOLLOWING_ERROR,
+    SW_FOLLOWS_COMMAND,
     SW_INTERNAL_LIMIT,
     PowerState,
 )
@@ -201,6 +210,8 @@ _STATUSWORD = {**REPORTED_STATUSWORD, PowerState.NOT_READY_TO_SWITCH_ON: 0x0200,
 _ERROR_REGISTER_BITS = {0x2: 0x02, 0x3: 0x04, 0x4: 0x08}
 _COMMUNICATION_ERROR_CLASSES = (0x81, 0x82)
 _POWER_STAGE_ON = (PowerState.SWITCHED_ON, PowerState.OPERATION_ENABLED, PowerState.QUICK_STOP_ACTIVE)
+OD_ERROR_HISTORY = 0x1003               # pre-defined error field: :00 count, :01 the newest
+_MODES = (MODE_CSP, MODE_HOMING)
 
 
 def error_register_of(code: int) -> int:
@@ -665,6 +676,8 @@ class Cia301Slave:
                 return ABORT_VALUE_RANGE
             if not current & COB_INVALID and not value & COB_INVALID and (value ^ current) & COB_ID_MASK:
                 return ABORT_VALUE_RANGE         # the identifier of a valid EMCY does not change
+        if index == OD_ERROR_HISTORY and value != 0:
+            return ABORT_VALUE_RANGE             # only 0 (clear the history) may be written
         if index == OD_CONSUMER_HEARTBEAT and subindex == 1 and value & 0xFFFF and (
                 value >> 24 or not 1 <= (value >> 16) & 0xFF <= 127):
             return ABORT_VALUE_RANGE             # reserved bits set or no such node
@@ -822,14 +835,57 @@ class Cia301Slave:
 
 
 # =========================================================================== CiA 402
-class SimulatedAxisDrive(Cia301Slave):
+class _HomingMode:
+    """The homing-mode part of :class:`SimulatedAxisDrive` (a mixin: its state is the drive's)."""
+
+    def _set_mode(self, mode: int) -> None:
+        if mode != self.mode:
+            self.homing.interrupt()
+        self.mode = mode
+
+    def _command_homing(self, start: bool) -> None:
+        """Controlword bit 4 rising in OPERATION ENABLED, homing mode: a homing starts; bit 8
+        (halt) interrupts it."""
+        if self.mode != MODE_HOMING:
+            return
+        if self.controlword & CW_BIT_HALT:
+            self.homing.interrupt()
+        elif start and self.state is PowerState.OPERATION_ENABLED:
+            v = self.value
+            params = HomingParameters(v(OD_HOMING_METHOD), v(OD_HOME_OFFSET), float(v(OD_HOMING_SPEEDS, 1)),
+                                      float(v(OD_HOMING_SPEEDS, 2)), float(v(OD_HOMING_ACCELERATION)))
+            home = self.homing.start(params, self.position)
+            if home is not None:
+                self._shift_frame(home - self.position)
+                self.position = home
+
+    def _step_homing(self, dt: float) -> None:
+        """One cycle enabled in homing mode: the homing's motion; the CSP target follows the
+        position, so CSP resumes where the homing left the axis."""
+        self.position, self.velocity, shift = self.homing.step(self.position, self.velocity, dt)
+        self._shift_frame(shift)
+        self.target = self.previous_target = self.position
+        self.demand_counts = self.position_counts()
+        self._demands.extend([(self.demand_counts, 0)] * self._demands.maxlen)
+
+    def _shift_frame(self, shift: float) -> None:
+        """The position frame moved by ``shift`` counts (the home position was set): the
+        hardware limits, fixed to the machine, move with it."""
+        lo, hi = self.hardware_limit_counts
+        self.hardware_limit_counts = (lo + shift, hi + shift)
+
+
+class SimulatedAxisDrive(_HomingMode, Cia301Slave):
     """One simulated CiA 402 CSP drive (positions in counts, like a real drive): the power
     state machine (the transition table only), the CSP motor model, the targets limited to
-    0x607D, the following-error and position-limit faults, the 0x6007 reaction."""
+    0x607D, the following-error and position-limit faults, the 0x6007 reaction, homing mode
+    (:class:`.simhoming.SimHoming`, its switch at ``home_switch`` axis units; ``homed``: the
+    drive powers on homed) and the error history 0x1003."""
 
     def __init__(self, sim: "DriveSimulator", scale: AxisScale, *, max_velocity: float,
                  max_acceleration: float, bandwidth_hz: float, initial_q: float,
-                 eds_path: Path = EDS_PATH, traits: DriveTraits = STRICT_DRIVE):
+                 eds_path: Path = EDS_PATH, traits: DriveTraits = STRICT_DRIVE,
+                 home_switch: float = 0.0, homed: bool = False):
         self.scale = scale
         self.v_max = max_velocity * scale.counts_per_unit            # counts/s
         self.a_max = max_acceleration * scale.counts_per_unit        # counts/s^2
@@ -846,6 +902,10 @@ class SimulatedAxisDrive(Cia301Slave):
         self.stalled = False                     # injected: the motor does not move
         self._power_on_fault = traits.power_on_fault
         self._first_enable_pending = traits.first_enable_s > 0
+        self._homed_at_power_on = homed
+        self.homing = SimHoming(scale.sign * home_switch * scale.counts_per_unit + scale.offset_counts,
+                                homed)
+        self.error_history: deque[int] = deque(maxlen=4)
         super().__init__(sim, scale.node_id, eds_path, traits)
         self._live: dict[int, Callable[[], int]] = {
             OD_STATUSWORD: self.statusword, OD_POSITION_ACTUAL: self.position_counts,
@@ -858,6 +918,9 @@ class SimulatedAxisDrive(Cia301Slave):
 
     # ------------------------------------------------------------------ object dictionary
     def _read_live(self, index: int, subindex: int, od) -> int | None:
+        if index == OD_ERROR_HISTORY:
+            history = self.error_history
+            return len(history) if subindex == 0 else (history[subindex - 1] if subindex <= len(history) else 0)
         getter = self._live.get(index)
         return getter() if getter is not None else None
 
@@ -866,8 +929,10 @@ class SimulatedAxisDrive(Cia301Slave):
         return getter() if getter is not None else self.value(index, subindex)
 
     def _application_write_problem(self, index: int, subindex: int, value: int) -> int | None:
-        if index == OD_MODES_OF_OPERATION and value != MODE_CSP:
-            return ABORT_VALUE_RANGE             # this drive only does CSP
+        if index == OD_MODES_OF_OPERATION and value not in _MODES:
+            return ABORT_VALUE_RANGE             # this drive does CSP and homing
+        if index == OD_HOMING_METHOD and value not in SIM_HOMING_METHODS:
+            return ABORT_VALUE_RANGE
         if index == OD_INTERPOLATION_PERIOD and subindex == 1 and value == 0:
             return ABORT_VALUE_RANGE
         if (index == OD_ABORT_CONNECTION_OPTION
@@ -885,7 +950,9 @@ class SimulatedAxisDrive(Cia301Slave):
         elif index == OD_VELOCITY_OFFSET:
             self.demand_velocity_offset = value
         elif index == OD_MODES_OF_OPERATION:
-            self.mode = value
+            self._set_mode(value)
+        elif index == OD_ERROR_HISTORY:
+            self.error_history.clear()
         elif index == OD_INTERPOLATION_PERIOD:
             self.period_s = self.value(index, 1) * 10.0 ** self.value(index, 2)
         elif index == OD_FOLLOWING_ERROR_WINDOW:
@@ -912,6 +979,8 @@ class SimulatedAxisDrive(Cia301Slave):
         self.connection_stop = False             # quick stop by connection loss: latched
         self._enable_since_s: float | None = None
         self.mode = self.node.variable(OD_MODES_OF_OPERATION).default
+        self.homing.power_on(self._homed_at_power_on)
+        self.error_history.clear()
         for index, subindex in ((OD_INTERPOLATION_PERIOD, 1), (OD_FOLLOWING_ERROR_WINDOW, 0),
                                 (OD_QUICK_STOP_OPTION, 0), (OD_QUICK_STOP_DECELERATION, 0),
                                 (OD_SOFTWARE_POSITION_LIMIT, 1), (OD_ABORT_CONNECTION_OPTION, 0)):
@@ -922,6 +991,7 @@ class SimulatedAxisDrive(Cia301Slave):
 
     def _application_started(self) -> None:
         """Transition 1 (NOT READY TO SWITCH ON -> SWITCH ON DISABLED), or FAULT at power-on."""
+        self._homed_at_power_on = False          # a reset node from now on: not homed
         if self.state is not PowerState.NOT_READY_TO_SWITCH_ON:
             return
         if self._power_on_fault is None:
@@ -940,12 +1010,14 @@ class SimulatedAxisDrive(Cia301Slave):
                 self.demand_counts = value
             elif index == OD_VELOCITY_OFFSET:
                 self.demand_velocity_offset = value
-            elif index == OD_MODES_OF_OPERATION and value == MODE_CSP:
-                self.mode = value
+            elif index == OD_MODES_OF_OPERATION and value in _MODES:
+                self._set_mode(value)
 
     # ------------------------------------------------------------------ live values
     def statusword(self) -> int:
         sw = _STATUSWORD[self.state]
+        if self.mode == MODE_HOMING:             # bits 10, 12, 13 are the homing's
+            sw = sw & ~SW_FOLLOWS_COMMAND | self.homing.statusword_bits(self.velocity)
         if self.following_bit:
             sw |= SW_FOLLOWING_ERROR
         if self.limit_bit or self.target_limited:
@@ -963,6 +1035,7 @@ class SimulatedAxisDrive(Cia301Slave):
         """A controlword reaches the drive (RPDO at the SYNC, or SDO): the fault reset acts on
         the rising edge of bit 7 only; every other command by the transition table."""
         rising = controlword & CW_BIT_FAULT_RESET and not self.controlword & CW_BIT_FAULT_RESET
+        start = controlword & CW_BIT_HOMING_START and not self.controlword & CW_BIT_HOMING_START
         self.controlword = controlword
         if rising and self.state is PowerState.FAULT:
             self._enter(PowerState.SWITCH_ON_DISABLED)             # transition 15
@@ -970,6 +1043,7 @@ class SimulatedAxisDrive(Cia301Slave):
             self.error_code = 0
             self.send_emcy(0x0000, 0)                              # error reset
         self._evaluate()
+        self._command_homing(bool(start))
 
     def _evaluate(self) -> None:
         # Twice: switch on + enable operation from READY TO SWITCH ON is transitions 3 and 4.
@@ -1021,6 +1095,8 @@ class SimulatedAxisDrive(Cia301Slave):
 
     def _enter(self, state: PowerState) -> None:
         self.state = state
+        if state is not PowerState.OPERATION_ENABLED:
+            self.homing.interrupt()
         if state is PowerState.SWITCH_ON_DISABLED:
             self.connection_stop = False
 
@@ -1029,7 +1105,9 @@ class SimulatedAxisDrive(Cia301Slave):
         if self.state in (PowerState.FAULT, PowerState.FAULT_REACTION_ACTIVE):
             return
         self.state = PowerState.FAULT_REACTION_ACTIVE
+        self.homing.abort(f"fault 0x{code:04X}")
         self.error_code = code
+        self.error_history.appendleft(code)
         self.send_emcy(code, error_register_of(code))
 
     def fault_position_limit(self) -> None:
@@ -1067,6 +1145,9 @@ class SimulatedAxisDrive(Cia301Slave):
 
     def _step_motor(self) -> None:
         dt, S = self.period_s, PowerState
+        if self.state is S.OPERATION_ENABLED and self.mode == MODE_HOMING:
+            self._step_homing(dt)
+            return
         if self.state is S.OPERATION_ENABLED and self.mode == MODE_CSP:
             if self.stalled:
                 self.velocity = 0.0
@@ -1095,7 +1176,7 @@ class SimulatedAxisDrive(Cia301Slave):
     def _check_limits(self) -> None:
         if self.state is not PowerState.OPERATION_ENABLED:
             return
-        if abs(self.target - self.position) > self.window_counts:
+        if self.mode == MODE_CSP and abs(self.target - self.position) > self.window_counts:
             self.following_bit = True
             self.fault(EMCY_FOLLOWING_ERROR)
         elif not self.hardware_limit_counts[0] <= self.position <= self.hardware_limit_counts[1]:
@@ -1106,7 +1187,7 @@ class SimulatedAxisDrive(Cia301Slave):
         super().tick(now_s)
         periods = self.traits.sync_watchdog_periods
         if (periods is not None and self.state is PowerState.OPERATION_ENABLED
-                and self.last_sync_s is not None
+                and self.mode == MODE_CSP and self.last_sync_s is not None
                 and now_s - self.last_sync_s > (periods + 0.5) * self.period_s):
             self.fault(EMCY_COMMUNICATION)       # the SYNC watchdog
 
@@ -1160,9 +1241,9 @@ class DriveSimulator:
 
     def __init__(self, cfg, bus: can.BusABC, *, faults: Iterable[FaultSpec] = (),
                  personalities: Iterable[PersonalitySpec] = (),
-                 initial_q: Sequence[float] | None = None, eds_path: Path = EDS_PATH,
+                 initial_q: Sequence[float] | None = None, eds_path: Path | None = None,
                  tick_source: Callable[[], int] | None = None,
-                 master_bus: MasterBusFaults | None = None):
+                 master_bus: MasterBusFaults | None = None, homed: bool | None = None):
         self.cfg = cfg
         self.bus = bus
         self.master_bus = master_bus      # the master's adapter, for send_error / bus_off
@@ -1171,6 +1252,9 @@ class DriveSimulator:
         self.t_s = cfg.timing.setpoint_period_s
         self.tick_source = tick_source
         scales = axis_scales(cfg)
+        # Drives told where they stand are homed (those positions are the config's frame);
+        # standing at the middle of their limits, they power on not homed.
+        homed = initial_q is not None if homed is None else homed
         if initial_q is None:
             initial_q = [(lo + hi) / 2 for lo, hi in cfg.limits.joints.position]
         if len(initial_q) != len(scales):
@@ -1198,8 +1282,10 @@ class DriveSimulator:
         self.drives = [SimulatedAxisDrive(self, s, max_velocity=sim.max_velocity[i],
                                           max_acceleration=sim.max_acceleration[i],
                                           bandwidth_hz=sim.bandwidth_hz, initial_q=initial_q[i],
-                                          eds_path=eds_path,
-                                          traits=drive_traits(s.node_id, self.personalities))
+                                          eds_path=eds_path or Path(cfg.drives.axes[i].eds),
+                                          traits=drive_traits(s.node_id, self.personalities),
+                                          home_switch=(sim.home_switch or (0.0,) * len(scales))[i],
+                                          homed=homed)
                        for i, s in enumerate(scales)]
         self._by_node = {d.node_id: d for d in self.drives}
         self._sdo_servers = {COB_SDO_REQUEST + d.node_id: d for d in self.drives}
@@ -1439,7 +1525,7 @@ class _Routes:
 def run_simulator(cfg, *, interface: str, channel: str, bitrate: int | None = None,
                   faults: Iterable[FaultSpec] = (), personalities: Iterable[PersonalitySpec] = (),
                   initial_q: Sequence[float] | None = None, duration_s: float | None = None,
-                  stop: threading.Event | None = None) -> DriveSimulator:
+                  stop: threading.Event | None = None, bus: can.BusABC | None = None) -> DriveSimulator:
     """The simulated drives as a stand-alone node set on any python-can bus (``athena-hil
     sim-drives``): boot, then serve until ``stop`` is set or ``duration_s`` has passed.
     Fault ticks count SYNCs from the first SYNC seen.  Raises OSError/can.CanError if the
@@ -1447,7 +1533,7 @@ def run_simulator(cfg, *, interface: str, channel: str, bitrate: int | None = No
     kwargs = {"interface": interface, "channel": channel}
     if bitrate is not None and interface != "virtual":
         kwargs["bitrate"] = bitrate
-    bus = can.Bus(**kwargs)
+    bus = bus or can.Bus(**kwargs)     # an opened ``bus`` is used (and shut down) as it is
     try:
         sim = DriveSimulator(cfg, bus, faults=faults, personalities=personalities, initial_q=initial_q)
         sim.boot()

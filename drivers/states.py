@@ -47,6 +47,21 @@ SW_INTERNAL_LIMIT = 1 << 11      # e.g. a target limited to 0x607D
 SW_FOLLOWS_COMMAND = 1 << 12     # CSP: drive follows the command value
 SW_FOLLOWING_ERROR = 1 << 13     # CSP: following error
 
+# --------------------------------------------------------------------------- homing mode (0x6060 = 6)
+MODE_HOMING = 6                  # 0x6060 / 0x6061: homing mode
+OD_HOME_OFFSET = 0x607C          # position units: the position actual at the home position
+OD_HOMING_METHOD = 0x6098        # int8: the CiA 402 homing method
+OD_HOMING_SPEEDS = 0x6099        # :01 search for the switch, :02 search for zero (velocity units)
+OD_HOMING_ACCELERATION = 0x609A  # acceleration units
+OD_SUPPORTED_DRIVE_MODES = 0x6502
+SUPPORTED_MODE_HOMING = 1 << 5   # 0x6502 bit 5: homing mode
+SUPPORTED_MODE_CSP = 1 << 7      # 0x6502 bit 7: cyclic synchronous position
+CW_BIT_HOMING_START = 1 << 4     # homing mode: the rising edge starts a homing
+CW_BIT_HALT = 1 << 8
+SW_TARGET_REACHED = 1 << 10      # homing mode: the homing ended (attained, interrupted, error)
+SW_HOMING_ATTAINED = 1 << 12     # homing mode: homing attained (homed since power-on)
+SW_HOMING_ERROR = 1 << 13        # homing mode: homing error
+
 # (mask, value) per state, CiA 402 statusword table.
 _STATE_PATTERNS = (
     (0x4F, 0x00, PowerState.NOT_READY_TO_SWITCH_ON),
