@@ -57,6 +57,9 @@ from athena_hil.core.kinematics import Kinematics
 from athena_hil.shell import outcome as outcome_mod
 from athena_hil.shell.loop import quick_stop_hold_ticks
 from athena_hil.shell.recorder import RecorderError, read_csv_rows
+from athena_hil.sim import matrix_bus
+from athena_hil.sim.matrix_checks import (EndExpectation, MeasuredStop, check_quick_stop_accel, check_run_end,
+                                          measure_quick_stop)
 
 XYZ = ("x", "y", "z")
 Q_COLUMNS = ("q1_mm", "q2_mm", "q3_rad", "q4_rad")
@@ -95,6 +98,12 @@ class MatrixRow:
     runtime_s: float = 0.0
     exit_code: int | None = None      # of the row's (first) run
     outcome: str | None = None        # summary.json "outcome" of that run
+    # From the drives' measured positions (can.log) over every run of the row:
+    margin_mm: float | None = None          # least workspace distance of the measured tip (< 0: outside)
+    end_offset_mm: float | None = None      # largest final measured tip to commanded stop point
+    max_deviation_mm: float | None = None   # largest measured-to-commanded tip distance (trajectory.csv)
+    max_abs_accel_vector_mm_s2: float | None = None   # |a| as a vector (same source as max_abs_accel)
+    disable: str = ""                       # how the drives ended, from the bus
 
     def as_json(self) -> dict:
         return {"fault": self.fault, "kind": self.kind, "expected": self.expected,
@@ -106,6 +115,10 @@ class MatrixRow:
                 "failures": self.failures,
                 "measured_joint_decel": (None if self.measured_joint_decel is None
                                          else [_round(a) for a in self.measured_joint_decel]),
+                "margin_mm": _round(self.margin_mm), "end_offset_mm": _round(self.end_offset_mm),
+                "max_deviation_mm": _round(self.max_deviation_mm),
+                "max_abs_accel_vector_mm_s2": _round(self.max_abs_accel_vector_mm_s2),
+                "disable": self.disable,
                 "runtime_s": round(self.runtime_s, 3)}
 
 
@@ -122,6 +135,11 @@ class Case:
     run: Callable[["Context", Path, MatrixRow], None]
     fast: bool = False          # in the subset the unit tests run
     outcome: str = outcome_mod.FAULT_STOP   # how the row's run must end (summary.json "outcome")
+    end: EndExpectation = EndExpectation.CONFIRMED   # what the bus can show of the drives' end
+    measured_end: bool = True   # the drives' final measured tip is checked against the commanded stop point
+    # How far (mm) the drives' final measured tip may be from the commanded stop point;
+    # None: watchdog.tip_deviation_mm (the drives follow the setpoints to the end).
+    end_bound: Callable[["Context"], float] | None = None
 
 
 # --------------------------------------------------------------------------- one run's record
@@ -143,8 +161,12 @@ class RunRecord:
         return self.summary["watchdog_events"] if self.summary else []
 
     def first_event(self, kind: str, detail_contains: str = "") -> dict | None:
-        return next((e for e in self.events if e["kind"] == kind and detail_contains in e["detail"]),
-                    None)
+        """The first event of ``kind`` whose detail contains ``detail_contains`` (or, for
+        "node N", whose node_id is N)."""
+        def node_is(e: dict) -> bool:
+            return e.get("node_id") is not None and detail_contains.strip() == f"node {e['node_id']}"
+        return next((e for e in self.events if e["kind"] == kind
+                     and (detail_contains in e["detail"] or node_is(e))), None)
 
     def states(self) -> list[str]:
         return [r["state"] for r in self.traj]
@@ -161,6 +183,11 @@ class Context:
         self.a_max = max(self.cfg.command.staircase.a_max)
         self.v_top = self.cfg.command.staircase.levels[-1]
         self.x0 = self.cfg.initial_tip_mm
+        self.runs: list[tuple[RunRecord, Path]] = []   # every run made, with its config
+
+    def note_run(self, rec: "RunRecord", config_path: Path | None = None) -> None:
+        """Record a run for the checks every run gets (:func:`run_case`)."""
+        self.runs.append((rec, Path(config_path) if config_path else self.config_path))
 
     # -- files
     def write_scenario(self, path: Path, events, duration_s: float, initial_tip_mm=None) -> Path:
@@ -185,7 +212,9 @@ class Context:
         err = io.StringIO()
         with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(err):
             code = main(["run", "--sim", "--fast", "--out", str(out), *args])
-        return read_run(out, code, err.getvalue(), self.t_s)
+        rec = read_run(out, code, err.getvalue(), self.t_s)
+        self.note_run(rec, args[args.index("--config") + 1] if "--config" in args else None)
+        return rec
 
 
 def read_run(out: Path, code: int, stderr: str, t_s: float) -> RunRecord:
@@ -226,88 +255,6 @@ def max_tip_accel(run: RunRecord, start: int = 0) -> float:
     """max |a| over the axes of the commanded tip acceleration, rows >= start."""
     ax, ay, az = run.col("ax_mm_s2"), run.col("ay_mm_s2"), run.col("az_mm_s2")
     return max((max(abs(ax[i]), abs(ay[i]), abs(az[i])) for i in range(start, len(ax))), default=0.0)
-
-
-@dataclass
-class MeasuredStop:
-    """The drives' own motion after the quick stop, from the TPDO1 positions in can.log."""
-    after_quick_stop_s: float | None     # None: no feedback after the quick stop
-    joint_decel: list[float]             # max |d2q/dt2| per joint (axis units/s^2)
-    tip_accel_mm_s2: float | None        # max |a| of the tip of the measured joints
-    targets_held: bool                   # every RPDO1 after the quick stop repeats the last target
-    silent_nodes: list[int]              # nodes with no TPDO1 after the quick stop
-
-
-def _rpdo1(m: can.Message) -> tuple[int, int]:
-    return struct.unpack_from("<Hi", m.data)
-
-
-def measure_quick_stop(ctx: Context, log_path: Path) -> MeasuredStop | None:
-    """None if no quick stop reached the bus (no RPDO1 with controlword 0x02)."""
-    from athena_hil.drivers.units import axis_scales
-
-    scales = axis_scales(ctx.cfg)
-    nodes = [s.node_id for s in scales]
-    msgs = [m for m in can.LogReader(str(log_path)) if not m.is_error_frame]
-    rpdo = {0x200 + n: i for i, n in enumerate(nodes)}
-    tpdo = {0x180 + n: i for i, n in enumerate(nodes)}
-    qs = next((i for i, m in enumerate(msgs) if m.arbitration_id in rpdo and len(m.data) == 6
-               and _rpdo1(m)[0] == CW_QUICK_STOP), None)
-    if qs is None:
-        return None
-    last_target = [None] * len(nodes)
-    for m in msgs[:qs]:
-        if m.arbitration_id in rpdo and len(m.data) == 6:
-            last_target[rpdo[m.arbitration_id]] = _rpdo1(m)[1]
-    held = all(_rpdo1(m)[1] == last_target[rpdo[m.arbitration_id]]
-               for m in msgs[qs:] if m.arbitration_id in rpdo and len(m.data) == 6)
-    syncs = [i for i, m in enumerate(msgs) if m.arbitration_id == COB_SYNC]
-    s0 = next(j for j, i in enumerate(syncs) if i > qs)
-    # Per node: SYNC index -> position answering it, from two SYNCs before the quick stop's on.
-    series: list[dict[int, float]] = [{} for _ in nodes]
-    for j in range(max(0, s0 - 2), len(syncs)):
-        hi = syncs[j + 1] if j + 1 < len(syncs) else len(msgs)
-        for m in msgs[syncs[j] + 1:hi]:
-            k = tpdo.get(m.arbitration_id)
-            if k is not None and len(m.data) == 6:
-                series[k][j] = scales[k].from_counts(_rpdo1(m)[1])
-    t_s = ctx.t_s
-    decel = [0.0] * len(nodes)
-    last_move = None
-    silent = [nodes[k] for k in range(len(nodes)) if not any(j >= s0 for j in series[k])]
-    for k, ser in enumerate(series):
-        js = sorted(ser)
-        for ja, jb in itertools.pairwise(js):
-            if jb >= s0 and ser[ja] != ser[jb]:
-                last_move = jb if last_move is None else max(last_move, jb)
-        for ja, jb, jc in zip(js[:-2], js[1:-1], js[2:], strict=True):
-            if jc >= s0:
-                v1 = (ser[jb] - ser[ja]) / ((jb - ja) * t_s)
-                v2 = (ser[jc] - ser[jb]) / ((jc - jb) * t_s)
-                decel[k] = max(decel[k], abs(v2 - v1) / ((jc - jb) * t_s))
-    if len(silent) == len(nodes):
-        return MeasuredStop(None, decel, None, held, silent)
-    # The tip of the measured joints, where q1..q3 all answered.
-    common = sorted(set(series[0]) & set(series[1]) & set(series[2]))
-    tips, guess = [], None
-    for j in common:
-        try:
-            tip = ctx.kin.fk([series[k][j] for k in range(3)], tip_guess_mm=guess)
-        except ValueError:      # a measured pose without a tip: no tip figure, the joints remain
-            tips = []
-            break
-        guess = tip
-        tips.append((j, tip))
-    tip_a = None
-    if len(tips) >= 3:
-        tip_a = 0.0
-        for (ja, a), (jb, b), (jc, c) in zip(tips[:-2], tips[1:-1], tips[2:], strict=True):
-            if jc >= s0:
-                for i in range(3):
-                    acc = ((c[i] - b[i]) / (jc - jb) - (b[i] - a[i]) / (jb - ja)) / (t_s * t_s)
-                    tip_a = max(tip_a, abs(acc))
-    after_s = 0.0 if last_move is None else (last_move - s0 + 1) * t_s
-    return MeasuredStop(after_s, decel, tip_a, held, silent)
 
 
 # --------------------------------------------------------------------------- row checks
@@ -359,7 +306,7 @@ def _check_nothing_after(ctx: Context, run: RunRecord, qs_row: int, fails: list[
     last = {}
     for m in can.LogReader(str(run.out / "can.log")):
         if 0x200 < m.arbitration_id < 0x280 and len(m.data) == 6:
-            last[m.arbitration_id] = _rpdo1(m)
+            last[m.arbitration_id] = struct.unpack_from("<Hi", m.data)
     for s, q in zip(axis_scales(ctx.cfg), held, strict=True):
         cw, target = last.get(0x200 + s.node_id, (None, None))
         if cw != 0x0F or target != s.to_counts(q):
@@ -369,14 +316,21 @@ def _check_nothing_after(ctx: Context, run: RunRecord, qs_row: int, fails: list[
 
 def check_quick_stop(ctx: Context, run: RunRecord, row: MatrixRow, fault_s: float,
                      kinds: Sequence[str], bound_s: float, *, feedback_after: bool = True,
-                     contains: str = "", quick_stop_on_bus: bool = True) -> None:
-    """A drive-side fault: detected within ``bound_s``, quick stop, no new setpoint after it,
-    the drives at rest (measured) before the hold ends, joint deceleration within 0x6085."""
+                     contains: str = "", quick_stop_on_bus: bool = True,
+                     also: Sequence[tuple[str, str]] = ()) -> None:
+    """A drive-side fault: ``kinds[0]`` detected within ``bound_s`` of the fault, every other
+    expected event (``kinds[1:]`` with ``contains``, ``also`` as (kind, detail text)) at or
+    after it; quick stop; per node, every RPDO1 from its quick stop on carries the target it
+    had before (can.log); the drives at rest (measured) before the hold ends, joint deceleration
+    within 0x6085; the measured and the commanded tip acceleration against their bounds."""
     fails = row.failures
     if not _started(run, row):
         return
     row.records_lost = records_lost(run, fails)
     ev = _expect_event(run, kinds[0], fault_s, bound_s, fails, contains)
+    end_s = len(run.traj) * ctx.t_s
+    for kind, text in [(k, contains) for k in kinds[1:]] + list(also):
+        _expect_event(run, kind, fault_s, end_s - fault_s, fails, text)
     states = run.states()
     qs_row = next((i for i, s in enumerate(states) if s == "QUICK_STOP"), None)
     if qs_row is None:
@@ -388,15 +342,12 @@ def check_quick_stop(ctx: Context, run: RunRecord, row: MatrixRow, fault_s: floa
     if reason not in same_tick:
         fails.append(f"stop reason {run.summary['stop_reason']!r}: not an event of the tick that "
                      f"detected the fault ({sorted(same_tick)})")
-    qs_s = qs_row * ctx.t_s
-    held = {tuple(r[c] for c in Q_COLUMNS) for r in run.traj[qs_row:]}
-    if len(held) != 1:
-        fails.append("the setpoint columns changed after the quick stop")
     detected = f"{kinds[0]} at {_fmt_s(ev and ev['time_s'])}"
     m = measure_quick_stop(ctx, run.out / "can.log")
     if not quick_stop_on_bus:
         _check_nothing_after(ctx, run, qs_row, fails)
-        row.observed = (f"{detected}; quick stop at {qs_s:.2f} s, could not be sent "
+        row.standstill_s = _bus_standstill_s(ctx, run, fault_s)
+        row.observed = (f"{detected}; quick stop at {qs_row * ctx.t_s:.2f} s, could not be sent "
                         f"({run.summary['drive_counters']['send_errors']} sends refused); the last "
                         "setpoints on the bus are the held ones")
         if m is not None:
@@ -405,23 +356,54 @@ def check_quick_stop(ctx: Context, run: RunRecord, row: MatrixRow, fault_s: floa
     if m is None:
         fails.append("can.log has no RPDO1 with controlword 0x02 (quick stop)")
         return
-    if not m.targets_held:
-        fails.append("an RPDO1 after the quick stop carries a new target")
+    _judge_measured_stop(ctx, run, row, m, qs_row, fault_s, detected, feedback_after)
+
+
+def _bus_standstill_s(ctx: Context, run: RunRecord, fault_s: float) -> float | None:
+    """Without feedback: from the fault to the end of the cycle that sent the last RPDO1
+    target change on the bus (can.log), after which the setpoints stand still; that target
+    is found in trajectory.csv's setpoints to give its tick."""
+    from athena_hil.drivers.units import axis_scales
+
+    scales = axis_scales(ctx.cfg)
+    bus = matrix_bus.read_bus(run.out / "can.log", [s.node_id for s in scales])
+    last = matrix_bus.last_target_change(bus)
+    if last is None:
+        return None
+    node, _, target = last
+    k = next(i for i, s in enumerate(scales) if s.node_id == node)
+    ticks = [i for i, r in enumerate(run.traj) if r["sent"] == "1"
+             and scales[k].to_counts(float(r[Q_COLUMNS[k]])) == target]
+    if not ticks:
+        run_fails = f"the last target change on the bus (node {node}: {target}) is no recorded setpoint"
+        raise ValueError(run_fails)
+    return max(0.0, (ticks[-1] + 1) * ctx.t_s - fault_s)
+
+
+def _judge_measured_stop(ctx: Context, run: RunRecord, row: MatrixRow, m: MeasuredStop, qs_row: int,
+                         fault_s: float, detected: str, feedback_after: bool) -> None:
+    fails = row.failures
+    fails += m.held_failures()
     limits = ctx.cfg.limits.joints.max_acceleration
     scales_counts = [1.0 / a.counts_per_unit for a in ctx.cfg.drives.axes]
     for k, (a, lim, c) in enumerate(zip(m.joint_decel, limits, scales_counts, strict=True)):
         # two counts of quantisation in a second difference
         if a > lim * 1.02 + 4 * c / ctx.t_s ** 2:
             fails.append(f"q{k + 1} measured deceleration {a:.4g} > 0x6085 {lim:g}")
+    check_quick_stop_accel(ctx, m, run, qs_row, fails)
     row.measured_joint_decel = m.joint_decel
     row.max_abs_accel_mm_s2 = m.tip_accel_mm_s2
+    row.max_abs_accel_vector_mm_s2 = m.tip_accel_vector_mm_s2
+    qs_s = qs_row * ctx.t_s
     if m.silent_nodes and m.after_quick_stop_s is not None:
         detected += f"; node(s) {m.silent_nodes} without feedback"
     if m.after_quick_stop_s is None:
         if feedback_after:
             fails.append("no drive feedback after the quick stop")
-        row.observed = (f"{detected}; quick stop at {qs_s:.2f} s, targets held; no feedback after "
-                        "it (the drives' own SYNC/heartbeat-loss reaction stops them)")
+        row.standstill_s = _bus_standstill_s(ctx, run, fault_s)
+        row.observed = (f"{detected}; quick stop at {qs_s:.2f} s, targets held on the bus (standstill "
+                        f"commanded {_fmt_s(row.standstill_s)} after the fault); no feedback after it "
+                        "(the drives' own SYNC/heartbeat-loss reaction stops them)")
         return
     hold_s = quick_stop_hold_ticks(ctx.cfg) * ctx.t_s
     if m.after_quick_stop_s > hold_s:
@@ -431,9 +413,13 @@ def check_quick_stop(ctx: Context, run: RunRecord, row: MatrixRow, fault_s: floa
         fails.append(f"disabled {len(run.traj) - 1 - qs_row} ticks after the quick stop, "
                      f"before the hold of {quick_stop_hold_ticks(ctx.cfg)} ticks")
     row.standstill_s = qs_s - fault_s + m.after_quick_stop_s
-    row.observed = (f"{detected}; quick stop at {qs_s:.2f} s, targets held; drives at rest "
+    bounds = m.tip_accel_bounds
+    acc = ("-" if m.tip_accel_mm_s2 is None or bounds is None else
+           f"tip |a_i| {m.tip_accel_mm_s2:.0f} <= {max(bounds[0]):.0f}, |a| {m.tip_accel_vector_mm_s2:.0f} "
+           f"<= {bounds[1]:.0f} mm/s2")
+    row.observed = (f"{detected}; quick stop at {qs_s:.2f} s, targets held on the bus; drives at rest "
                     f"{m.after_quick_stop_s:.2f} s later (TPDO1); max decel q1 {m.joint_decel[0]:.0f}, "
-                    f"q2 {m.joint_decel[1]:.0f} mm/s2, q3 {m.joint_decel[2]:.2f} rad/s2")
+                    f"q2 {m.joint_decel[1]:.0f} mm/s2, q3 {m.joint_decel[2]:.2f} rad/s2; {acc}")
 
 
 def check_controlled_stop(ctx: Context, run: RunRecord, row: MatrixRow, event_kind: str,
@@ -507,7 +493,9 @@ def _moving_joint(ctx: Context, direction=(0.0, 0.0, 1.0)) -> int:
 
 def _drive_fault_case(spec: str, kind: str, expected: str, event: str, bound: Callable[[Context], float],
                       feedback_after: bool = True, fast: bool = False, moving_node: bool = False,
-                      quick_stop_on_bus: bool = True) -> Case:
+                      quick_stop_on_bus: bool = True, end: EndExpectation = EndExpectation.CONFIRMED,
+                      measured_end: bool = True, single_drive: bool = False,
+                      events: Sequence[str] = (), also: Sequence[tuple[str, str]] = ()) -> Case:
     def run(ctx: Context, work: Path, row: MatrixRow) -> None:
         text = spec
         if moving_node:
@@ -515,10 +503,32 @@ def _drive_fault_case(spec: str, kind: str, expected: str, event: str, bound: Ca
             text = spec.replace("NODE", str(node))
             row.fault = row.fault.replace("NODE", str(node))
         rec = ctx.run(work / "run", "--scenario", str(_moving_scenario(ctx, work)), "--fault", text)
-        check_quick_stop(ctx, rec, row, FAULT_S, (event, "drive_fault"), bound(ctx),
-                         feedback_after=feedback_after, quick_stop_on_bus=quick_stop_on_bus,
+        check_quick_stop(ctx, rec, row, FAULT_S, (event, *events), bound(ctx),
+                         feedback_after=feedback_after, quick_stop_on_bus=quick_stop_on_bus, also=also,
                          contains=f"node {text.split(':')[1].split('=')[0]}" if ":" in text else "")
-    return Case(spec, kind, expected, run, fast)
+    end_bound = (lambda ctx: single_drive_end_bound(ctx, bound(ctx))) if single_drive else None
+    return Case(spec, kind, expected, run, fast, end=end, measured_end=measured_end, end_bound=end_bound)
+
+
+def single_drive_end_bound(ctx: Context, detect_s: float, direction=(0.0, 0.0, 1.0)) -> float:
+    """A drive that stops on its own fault (FAULT REACTION on 0x6085) stops where it is; the
+    others follow their setpoints until their quick stop acts, one SYNC after the detection
+    (within ``detect_s``).  Meanwhile the tip moves by that joint's column of D = dX/dq times
+    its rate: |D_:j| |dq_j/dt| (detect_s + t_s) for the worst joint, cruising at the top level
+    along ``direction``, added to the lag the watchdog accepts (tip_deviation_mm)."""
+    import numpy as np
+
+    from athena_hil.sim.matrix_checks import tip_per_joint
+
+    d = tip_per_joint(ctx.kin, ctx.x0)
+    dq = -np.asarray(ctx.kin.jacobian(ctx.x0)) @ (ctx.v_top * np.asarray(direction, dtype=float))
+    worst = max(float(np.linalg.norm(d[:, j])) * abs(float(dq[j])) for j in range(3))
+    return ctx.cfg.watchdog.tip_deviation_mm + worst * (detect_s + ctx.t_s)
+
+
+def _every_node(kind: str) -> list[tuple[str, str]]:
+    """The event ``kind`` for each axis node of the shipped config (1..4)."""
+    return [(kind, f"node {n} ") for n in (1, 2, 3, 4)]
 
 
 def _stale_bound(ctx: Context) -> float:
@@ -553,36 +563,42 @@ def drive_cases() -> list[Case]:
         cases.append(_drive_fault_case(
             f"emcy@{FAULT_S:g}:{node}", "emcy",
             "EMCY + FAULT on that node within 2 ticks; quick stop, targets held, at rest within the hold",
-            "drive_emcy", two, fast=node == 2))
+            "drive_emcy", two, fast=node == 2, single_drive=True, events=("drive_fault",)))
     cases += [
         _drive_fault_case(f"heartbeat_stop@{FAULT_S:g}:3", "heartbeat_lost",
                           "HEARTBEAT_LOST within 1.5 x 0x1017 (+ one beat); quick stop",
                           "drive_heartbeat_lost", _hb_bound),
         _drive_fault_case(f"tpdo_stop@{FAULT_S:g}:1", "stale_tpdo",
-                          "FEEDBACK_STALE within 3 feedback periods; quick stop",
-                          "drive_feedback_stale", _stale_bound),
+                          "FEEDBACK_STALE within 3 feedback periods; quick stop (the node's final "
+                          "position is not on the bus: no end point)",
+                          "drive_feedback_stale", _stale_bound, measured_end=False),
         _drive_fault_case(f"tpdo_delay@{FAULT_S:g}:2", "late_tpdo",
                           "TPDOs 5 SYNCs late: FEEDBACK_STALE within 3 feedback periods; quick stop",
                           "drive_feedback_stale", _stale_bound),
         _drive_fault_case(f"following_error@{FAULT_S:g}:NODE", "following_error",
                           "stalled motor of a moving joint: its measured tip off the commanded one "
                           "(drive_not_following); the others stop on the path; quick stop",
-                          "drive_not_following", _lag_bound, moving_node=True),
+                          "drive_not_following", _lag_bound, moving_node=True,
+                          events=("measured_compensated",)),
         _drive_fault_case(f"rpdo_drop@{FAULT_S:g}:NODE", "rpdo_lost",
                           "a moving joint's drive ignores RPDOs: its measured tip off the commanded one "
                           "(drive_not_following); the others stop on the path; quick stop",
-                          "drive_not_following", _lag_bound, moving_node=True),
+                          "drive_not_following", _lag_bound, moving_node=True,
+                          events=("measured_compensated",)),
         _drive_fault_case(f"position_limit@{FAULT_S:g}:1", "drive_position_limit",
                           "drive's own position limit (EMCY 0x8612): FAULT within 2 ticks; quick stop",
-                          "drive_emcy", two),
+                          "drive_emcy", two, single_drive=True, events=("drive_fault",)),
         _drive_fault_case(f"bus_off@{FAULT_S:g}", "bus_off",
                           "BUS_OFF within 2 ticks; quick stop commanded (it cannot reach the "
                           "drives: their own SYNC/heartbeat-loss reaction must stop them)",
                           "drive_bus_off", two, feedback_after=False, fast=True,
-                          quick_stop_on_bus=False),
+                          quick_stop_on_bus=False, end=EndExpectation.BUS_OFF, measured_end=False,
+                          also=[("drive_send_error", "")] + _every_node("drive_feedback_stale")),
         _drive_fault_case(f"bus_silence@{FAULT_S:g}", "bus_silence",
                           "FEEDBACK_STALE on every node within 3 feedback periods; quick stop",
-                          "drive_feedback_stale", _stale_bound, feedback_after=False),
+                          "drive_feedback_stale", _stale_bound, feedback_after=False,
+                          end=EndExpectation.SILENT, measured_end=False,
+                          also=_every_node("drive_feedback_stale") + _every_node("drive_heartbeat_lost")),
     ]
     return cases
 
@@ -1242,6 +1258,7 @@ def case_signal(sig: signal.Signals) -> Case:
             _, err = proc.communicate()
             row.failures.append(f"the run did not end within 30 s of {sig.name}")
         rec = read_run(out, proc.returncode, err.decode(errors="replace"), ctx.t_s)
+        ctx.note_run(rec, cfg)
         check_controlled_stop(ctx, rec, row, "stop_requested", None, 0.0, contains=sig.name)
         if rec.summary and rec.summary["stop_reason"] != f"stop_requested: {sig.name}":
             row.failures.append(f"stop reason {rec.summary['stop_reason']!r}")
@@ -1270,14 +1287,49 @@ def run_case(ctx: Context, case: Case, workdir: Path) -> MatrixRow:
     row = MatrixRow(case.fault, case.kind, case.expected, case.outcome)
     workdir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
+    ctx.runs.clear()
     try:
         case.run(ctx, workdir, row)
+        check_every_run(ctx, case, row)
     except Exception as exc:   # a broken row must not hide the others
         row.failures.append(f"{type(exc).__name__}: {exc}")
         row.observed = row.observed or f"error: {type(exc).__name__}: {exc}"
     row.runtime_s = time.perf_counter() - t0
     row.passed = not row.failures and row.records_lost == 0
     return row
+
+
+def check_every_run(ctx: Context, case: Case, row: MatrixRow) -> None:
+    """The checks of :func:`athena_hil.sim.matrix_checks.check_run_end` on every run the row
+    made (a failure names the run's directory when the row made more than one); the row
+    reports the worst of its runs."""
+    runs = list(ctx.runs)
+    if not runs:
+        row.failures.append("the row made no run")
+        return
+    contexts: dict[Path, Context] = {}
+    for rec, config_path in runs:
+        rctx = ctx if config_path == ctx.config_path else contexts.setdefault(config_path, Context(config_path))
+        fails: list[str] = []
+        end = check_run_end(rctx, rec, case.end, fails, measured_end=case.measured_end,
+                            end_bound_mm=None if case.end_bound is None else case.end_bound(rctx))
+        prefix = f"{Path(rec.out).name}: " if len(runs) > 1 else ""
+        row.failures += [prefix + f for f in fails]
+        row.margin_mm = _least(row.margin_mm, end.margin_mm)
+        row.end_offset_mm = _most(row.end_offset_mm, end.end_offset_mm)
+        row.max_deviation_mm = _most(row.max_deviation_mm, end.max_deviation_mm)
+        if row.max_abs_accel_mm_s2 is None:
+            row.max_abs_accel_mm_s2 = end.accel_axis_mm_s2
+        row.max_abs_accel_vector_mm_s2 = _most(row.max_abs_accel_vector_mm_s2, end.accel_vector_mm_s2)
+        row.disable = row.disable or end.disable
+
+
+def _least(a: float | None, b: float | None) -> float | None:
+    return b if a is None else a if b is None else min(a, b)
+
+
+def _most(a: float | None, b: float | None) -> float | None:
+    return b if a is None else a if b is None else max(a, b)
 
 
 def run_matrix(cases: Sequence[Case] | None = None, ctx: Context | None = None,
