@@ -311,7 +311,9 @@ def load_bus_times(path: Path, offset_ns: int) -> tuple[list[int], list[int]]:
 
     path = Path(path)
     if not path.is_file():
-        raise RunRecordError(f"{path}: file not found (every run logs its bus there)")
+        raise RunRecordError(f"{path}: file not found (athena-hil run writes every frame of its "
+                             "bus there, on simulated and real drives; expected a run directory "
+                             "of athena-hil run)")
     sync_ns: list[int] = []
     rpdo_ns: list[int] = []
     frames = 0

@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Callable
 
 from athena_hil import config as config_mod
+from athena_hil.cli.busargs import add_bus_arguments, apply_bus_arguments
 from athena_hil.config import RobotConfig
 from athena_hil.core.kinematics import FKError, Kinematics
 from athena_hil.inputs.scenario import ScenarioError
@@ -105,6 +106,7 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"with --fast: run even past {FAST_RUN_LIMIT_S:g} s of simulated time, "
                         f"{RECORD_LIMIT_BYTES / 1e9:g} GB of estimated records, or without a "
                         "duration")
+    add_bus_arguments(p)
 
 
 # --------------------------------------------------------------------------- the plan
@@ -144,6 +146,11 @@ def plan_run(args: argparse.Namespace) -> RunPlan:
         cfg = cfg.with_rate(args.rate_hz)
     if args.sim_initial_tip and not args.sim:
         raise RunError("--sim-initial-tip needs --sim")
+    if args.sim and any(getattr(args, k, None) is not None for k in ("interface", "channel", "bitrate")):
+        raise RunError("-i/--interface, -c/--channel, -b/--bitrate name the bus of real drives; "
+                       "--sim runs on an in-process virtual bus (for simulated drives on a real "
+                       "or virtual CAN bus: athena-hil sim-drives, then run without --sim)")
+    cfg = apply_bus_arguments(cfg, args)
     kin = Kinematics.from_config(cfg)
     faults = _parse_faults(args.fault, cfg, args.sim)
     inputs = _make_input(args, cfg, faults.hid)
@@ -369,7 +376,7 @@ class StartedRun:
     drives: Drives
     close_drives: Callable[[], None]
     q_meas: tuple[float, ...]
-    can_log: object | None      # the simulator's can.log writer (frames, frames_lost, error)
+    can_log: object | None      # the can.log writer (frames, frames_lost, error)
     tip0_mm: tuple[float, float, float]
 
 
@@ -397,7 +404,8 @@ def start_run(args, plan: RunPlan, out: Path) -> StartedRun:
 
 def _start_drives(args, plan: RunPlan, out: Path):
     """The drive system, configured and its position measured (not enabled); returns
-    (drives, closer, measured q, the simulator's can.log writer or None)."""
+    (drives, closer, measured q, the can.log writer: the simulator's, or the master's
+    bus log on real drives)."""
     from athena_hil.drivers.base import DriveError
 
     cfg = plan.cfg
@@ -413,10 +421,10 @@ def _start_drives(args, plan: RunPlan, out: Path):
         from athena_hil.drivers.master import CiA402Drives
 
         try:
-            drives = CiA402Drives.from_config(cfg)
+            drives = CiA402Drives.from_config(cfg, bus_log=out / "can.log")
         except DriveError as exc:
             raise StartRefused(str(exc), "drive") from None
-        closer, can_log = drives.close, None
+        closer, can_log = drives.close, drives.bus.log
     try:
         drives.configure()
         q_meas = drives.measure(0)
