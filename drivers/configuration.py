@@ -162,6 +162,7 @@ class NodePlan:
     pdos: tuple[PdoSetup, ...]
     writes: tuple[SdoWrite, ...]
     identity: tuple[int, int] | None   # (vendor id, product code) 0x1018 must hold, or None
+    identity_key: str = "drives.identity"   # the config key it comes from
 
 
 #: Read back after the configuration: the drive is in CSP.
@@ -204,6 +205,26 @@ def pdo_writes(pdo: PdoSetup) -> list[SdoWrite]:
 
 
 def pdo_setups(cfg, node: int) -> tuple[PdoSetup, ...]:
+    """The PDOs of the drive with node id ``node``: its axis's ``pdo:`` layout, or the default
+    one; every PDO of the predefined connection set that the layout does not use is
+    invalidated (a device's factory PDOs included)."""
+    axis = next(a for a in cfg.drives.axes if a.node_id == node)
+    if axis.pdo is None:
+        return _default_pdo_setups(cfg, node)
+    n = config_feedback_divisor(cfg)
+    by_comm = {m.comm: m for m in axis.pdo}
+    out = []
+    for kind, base, comms, transmission in (("RPDO", COB_RPDO1, OD_RPDO_COMM_ALL, RPDO_TRANSMISSION_SYNCHRONOUS),
+                                            ("TPDO", COB_TPDO1, OD_TPDO_COMM_ALL, n)):
+        for k, comm in enumerate(comms, 1):
+            m = by_comm.get(comm)
+            entries = () if m is None else tuple(o.entry for o in m.objects)
+            out.append(PdoSetup(f"{kind}{k}", comm, base + 0x100 * (k - 1) + node, entries,
+                                transmission if m is not None else 0, m is not None))
+    return tuple(out)
+
+
+def _default_pdo_setups(cfg, node: int) -> tuple[PdoSetup, ...]:
     """RPDO1 (controlword, target), RPDO2 (velocity offset), TPDO1 (statusword, position
     actual), TPDO2 (velocity actual), the feedback TPDOs every n-th SYNC; RPDO2/TPDO2 only
     when configured, RPDO3/4 and TPDO3/4 never (a device's factory PDOs are invalidated)."""
@@ -230,6 +251,51 @@ def pdo_setups(cfg, node: int) -> tuple[PdoSetup, ...]:
     return tuple(used + unused)
 
 
+# --------------------------------------------------------------------------- the cyclic frames
+@dataclass(frozen=True, slots=True)
+class FieldAt:
+    """Where one object sits in a PDO frame: the frame's COB-ID and size, the byte offset."""
+    cob_id: int
+    frame_bytes: int
+    offset: int
+
+
+@dataclass(frozen=True, slots=True)
+class CyclicLayout:
+    """Where the master finds and puts each cyclic value of one drive, from its PDOs."""
+    controlword: FieldAt
+    target_position: FieldAt
+    statusword: FieldAt
+    position_actual: FieldAt
+    velocity_offset: FieldAt | None
+    velocity_actual: FieldAt | None
+    other_tpdos: tuple[FieldAt, ...]      # TPDOs with nothing the master reads (offset 0)
+
+
+def cyclic_layout(pdos: tuple[PdoSetup, ...]) -> CyclicLayout:
+    """The :class:`CyclicLayout` of a drive's used PDOs (:func:`pdo_setups`)."""
+    where: dict[int, FieldAt] = {}
+    read_cobs: set[int] = set()
+    tpdos = []
+    for pdo in pdos:
+        if not pdo.used:
+            continue
+        size = sum(e & 0xFF for e in pdo.entries) // 8
+        offset = 0
+        for e in pdo.entries:
+            where[e >> 16] = FieldAt(pdo.cob_id, size, offset)
+            offset += (e & 0xFF) // 8
+        if pdo.comm in OD_TPDO_COMM_ALL:
+            tpdos.append(FieldAt(pdo.cob_id, size, 0))
+    for index in (OD_STATUSWORD, OD_VELOCITY_ACTUAL):
+        if index in where:
+            read_cobs.add(where[index].cob_id)
+    return CyclicLayout(where[OD_CONTROLWORD], where[OD_TARGET_POSITION], where[OD_STATUSWORD],
+                        where[OD_POSITION_ACTUAL], where.get(OD_VELOCITY_OFFSET),
+                        where.get(OD_VELOCITY_ACTUAL),
+                        tuple(t for t in tpdos if t.cob_id not in read_cobs))
+
+
 def _heartbeat_producer_ms(cfg) -> int:
     d = cfg.drives
     hb_ms = round(d.heartbeat_producer_s * 1000)
@@ -249,7 +315,7 @@ def _object_writes(cfg, axis_index: int) -> tuple[SdoWrite, ...]:
     hb_ms = _heartbeat_producer_ms(cfg)
     limits = software_limits_counts(cfg, axis_index)
     consumer_ms = round(d.master_heartbeat_timeout_s * 1000)
-    decel = round(cfg.limits.joints.max_acceleration[axis_index] * ax.counts_per_unit)
+    decel = round(cfg.limits.joints.max_acceleration[axis_index] * ax.acceleration_factor)
     return (
         # Bit 31 of 0x1005 is "do not care" (CiA 301): kept as the device has it.
         SdoWrite(OD_COB_ID_SYNC, None, COB_SYNC, "COB-ID SYNC", keep_bits=COB_INVALID),
@@ -261,7 +327,8 @@ def _object_writes(cfg, axis_index: int) -> tuple[SdoWrite, ...]:
                  scale.length_to_counts(d.following_error_window[axis_index]),
                  "following error window (counts)"),
         SdoWrite(OD_QUICK_STOP_OPTION, None, QUICK_STOP_OPTION_HOLD, "quick stop option code"),
-        SdoWrite(OD_QUICK_STOP_DECELERATION, None, decel, "quick stop deceleration (counts/s^2)"),
+        SdoWrite(OD_QUICK_STOP_DECELERATION, None, decel,
+                 "quick stop deceleration (acceleration units, counts/s^2 by default)"),
         SdoWrite(OD_SOFTWARE_POSITION_LIMIT, 1, limits[0], "software position limit min (counts)"),
         SdoWrite(OD_SOFTWARE_POSITION_LIMIT, 2, limits[1], "software position limit max (counts)"),
         SdoWrite(OD_ABORT_CONNECTION_OPTION, None, ABORT_CONNECTION_QUICK_STOP,
@@ -274,12 +341,21 @@ def _object_writes(cfg, axis_index: int) -> tuple[SdoWrite, ...]:
     )
 
 
+def extra_writes(cfg, axis_index: int) -> tuple[SdoWrite, ...]:
+    """The axis's ``sdo:`` writes, in order, each read back."""
+    return tuple(SdoWrite(w.index, w.subindex, w.value, f"sdo[{k}] of {cfg.drives.axes[axis_index].name}")
+                 for k, w in enumerate(cfg.drives.axes[axis_index].sdo))
+
+
 def node_plan(cfg, axis_index: int) -> NodePlan:
-    """The start-up configuration of the drive of axis ``axis_index``."""
-    node = cfg.drives.axes[axis_index].node_id
-    ident = cfg.drives.identity
-    return NodePlan(node, pdo_setups(cfg, node), _object_writes(cfg, axis_index),
-                    None if ident is None else (ident.vendor_id, ident.product_code))
+    """The start-up configuration of the drive of axis ``axis_index``: its PDOs, the standard
+    objects, then its ``sdo:`` writes."""
+    axis = cfg.drives.axes[axis_index]
+    ident = cfg.drives.identity_of(axis_index)
+    key = "drives.identity" if axis.identity is None else f"drives.axes[{axis_index}].identity"
+    return NodePlan(axis.node_id, pdo_setups(cfg, axis.node_id),
+                    _object_writes(cfg, axis_index) + extra_writes(cfg, axis_index),
+                    None if ident is None else (ident.vendor_id, ident.product_code), key)
 
 
 def sdo_configuration(cfg, axis_index: int) -> list[SdoWrite]:
@@ -322,7 +398,7 @@ def configure_device(port: SdoPort, plan: NodePlan, label: str, pdo_attempts: in
         raise DriveError(f"{label}: device type 0x{device_type:08X}, "
                          f"expected a CiA 402 drive (0x{DEVICE_TYPE_CIA402_SERVO:08X})")
     if plan.identity is not None:
-        _check_identity(port, label, plan.identity)
+        _check_identity(port, label, plan.identity, plan.identity_key)
     for pdo in plan.pdos:
         count.pdo_restarts += setup_pdo(port, pdo, label, pdo_attempts)
     written = [w for w in plan.writes if write_if_different(port, w, label, count)]
@@ -343,13 +419,13 @@ def _read(port: SdoPort, label: str, index: int, subindex: int, what: str) -> in
         raise DriveError(f"{label}: no SDO answer to a read of {what}: {exc}") from None
 
 
-def _check_identity(port: SdoPort, label: str, expected: tuple[int, int]) -> None:
+def _check_identity(port: SdoPort, label: str, expected: tuple[int, int], key: str) -> None:
     found = tuple(_read(port, label, OD_IDENTITY, sub, f"0x1018:{sub:02X} identity")
                   for sub in (IDENTITY_VENDOR_ID, IDENTITY_PRODUCT_CODE))
     if found != expected:
         raise DriveError(f"{label}: identity 0x1018 reports vendor id 0x{found[0]:08X}, product "
                          f"code 0x{found[1]:08X}; expected vendor id 0x{expected[0]:08X}, product "
-                         f"code 0x{expected[1]:08X} (drives.identity): another drive on this node id?")
+                         f"code 0x{expected[1]:08X} ({key}): another drive on this node id?")
 
 
 def write_if_different(port: SdoPort, w: SdoWrite, label: str, count: ConfigureCount) -> bool:

@@ -7,15 +7,18 @@ from the first enable command to the final disable) and the records of a stop
 (:class:`NodeStop`, :class:`StopReport`).  The start-up plan and its rules are
 :mod:`.configuration`, the detection rules :mod:`.monitor`, the power-state words
 :mod:`.states`, the units :mod:`.units`, the protocol numbers :mod:`.constants`, the
-schedule :mod:`.busload`.  It imports those and :mod:`.base`; nothing imports it but
-the code that starts a run (and :mod:`.simsystem`).
+schedule :mod:`.busload`, the opening of the bus :mod:`.busopen` and its log
+:mod:`.buslog`.  It imports those and :mod:`.base`; nothing imports it but the code that
+starts a run (and :mod:`.simsystem`).
 
 The ``canopen`` package does what it does well: the object dictionary from the EDS,
 the SDO client, NMT, and the decoding of heartbeat and EMCY frames.  The cyclic path
 is raw python-can with precomputed frames: per tick one RPDO1 per drive (controlword
 u16 + target i32, LE), optional RPDO2 (velocity offset 0x60B1), then one SYNC; the
 drives answer every n-th SYNC with TPDO1 (statusword u16 + position actual i32) and
-optional TPDO2 (velocity actual 0x606C).
+optional TPDO2 (velocity actual 0x606C).  That is the default layout; an axis's
+``pdo:`` may put these objects in other PDOs and in another order, and add TPDO objects
+the master does not read (:class:`.configuration.CyclicLayout` says where each one is).
 
 Bring-up (:meth:`CiA402Drives.configure`, :meth:`CiA402Drives.enable`):
 
@@ -71,25 +74,24 @@ from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from .base import AxisFeedback, DriveError, DriveEvent, DriveEventKind, Drives, SetpointRefused
 from .busload import config_feedback_divisor, master_heartbeat_every
+from .busopen import BusOpenError, open_bus
 from .configuration import (
     ConfigureCount,
+    CyclicLayout,
     NodePlan,
     SdoNoAnswer,
     SdoRefused,
     configure_device,
+    cyclic_layout,
     node_plan,
+    pdo_setups,
 )
 from .constants import (
     CAN_ERR_BUSOFF,
     COB_EMCY,
     COB_HEARTBEAT,
     COB_NMT,
-    COB_RPDO1,
-    COB_RPDO2,
     COB_SYNC,
-    COB_TPDO1,
-    COB_TPDO2,
-    EDS_PATH,
     NMT_BOOT_UP,
     NMT_ENTER_PRE_OPERATIONAL,
     NMT_OPERATIONAL,
@@ -118,9 +120,8 @@ from .units import axis_scales
 
 logger = logging.getLogger(__name__)
 
-_RPDO1 = struct.Struct("<Hi")            # controlword, target position
-_TPDO1 = struct.Struct("<Hi")            # statusword, position actual
-_I32 = struct.Struct("<i")               # velocity offset / velocity actual
+_U16 = struct.Struct("<H")               # controlword / statusword
+_I32 = struct.Struct("<i")               # target position / position actual / velocity
 _EMCY_BYTES = 8
 _HEARTBEAT_BYTES = 1
 _COUNTERS = ("setpoints_sent", "setpoints_refused", "frames_sent", "frames_received", "sync_sent",
@@ -385,11 +386,17 @@ class _BringUp:
     """The start-up of :class:`CiA402Drives`: every node up, configured, enabled (a mixin:
     its state and its cyclic path are the master's)."""
 
+    #: Called with the nodes' SDO ports once every node is up, before the configuration
+    #: (the run's homing check, :func:`athena_hil.shell.homing.homing_gate`); None: nothing.
+    before_configure: Callable[[Sequence[NodeSdo]], None] | None = None
+
     def configure(self) -> None:
         """Every node up (boot-up or SDO answer), its configuration read before it is
         written and read back, then NMT OPERATIONAL."""
         with self._sdo_exchange():
             self._await_boot()
+            if self.before_configure is not None:
+                self.before_configure(self.sdo)
             self.configure_counts = [configure_node(sdo, self._node_label(i), node_plan(self.cfg, i))
                                      for i, sdo in enumerate(self.sdo)]
             for node in self.nodes:
@@ -744,7 +751,7 @@ class CiA402Drives(_BringUp, _Stops, Drives):
     """Four CiA 402 drives in CSP on one CAN bus (see the module docstring)."""
 
     def __init__(self, cfg, bus: can.BusABC, *, peer: SteppedPeer | None = None,
-                 own_bus: bool = False, eds_path: Path = EDS_PATH):
+                 own_bus: bool = False, eds_path: Path | None = None):
         self.cfg = cfg
         self.bus = bus
         self.peer = peer
@@ -763,7 +770,8 @@ class CiA402Drives(_BringUp, _Stops, Drives):
         self.unexpected_by_id: dict[int, int] = {}
         self.network = canopen.Network(bus)
         self._booted = [threading.Event() for _ in self.scales]
-        self.nodes = [self._add_node(i, eds_path) for i in range(len(self.scales))]
+        # Each axis's own EDS (``drives.axes[i].eds``) unless one is given for all.
+        self.nodes = [self._add_node(i, eds_path or Path(ax.eds)) for i, ax in enumerate(d.axes)]
         self.sdo = [NodeSdo(node, d.sdo_timeout_s, d.sdo_retries, self.counters)
                     for node in self.nodes]
         self._build_frames()
@@ -800,11 +808,19 @@ class CiA402Drives(_BringUp, _Stops, Drives):
     def _build_frames(self) -> None:
         """The cyclic frames, built once and packed in place every cycle; the master's own
         heartbeat (which the drives consume, 0x1016) every m-th cycle."""
-        def frame(cob_id: int, size: int) -> can.Message:
-            return can.Message(arbitration_id=cob_id, data=bytearray(size), is_extended_id=False)
+        def frame(at) -> can.Message:
+            return can.Message(arbitration_id=at.cob_id, data=bytearray(at.frame_bytes),
+                               is_extended_id=False)
 
-        self._rpdo1 = [frame(COB_RPDO1 + s.node_id, _RPDO1.size) for s in self.scales]
-        self._rpdo2 = [frame(COB_RPDO2 + s.node_id, _I32.size) for s in self.scales]
+        self.layouts: list[CyclicLayout] = [cyclic_layout(pdo_setups(self.cfg, s.node_id))
+                                            for s in self.scales]
+        self._rpdo1 = [frame(lay.controlword) for lay in self.layouts]
+        self._rpdo1_offsets = [(lay.controlword.offset, lay.target_position.offset)
+                               for lay in self.layouts]
+        self._rpdo2 = ([frame(lay.velocity_offset) for lay in self.layouts]
+                       if self.velocity_feedforward else [])
+        self._rpdo2_offsets = [lay.velocity_offset.offset for lay in self.layouts
+                               if lay.velocity_offset is not None]
         self._sync = can.Message(arbitration_id=COB_SYNC, data=b"", is_extended_id=False)
         d = self.cfg.drives
         self.heartbeat_every = master_heartbeat_every(d.heartbeat_producer_s, self.t_s)
@@ -820,24 +836,36 @@ class CiA402Drives(_BringUp, _Stops, Drives):
     def _dispatch_table(self) -> dict[int, tuple[Callable[[int, can.Message], None], int]]:
         """CAN id -> (handler, axis index) of every frame the drives may send."""
         table = {}
-        for i, s in enumerate(self.scales):
-            table[COB_TPDO1 + s.node_id] = (self._on_tpdo1, i)
-            if self.velocity_feedback:
-                table[COB_TPDO2 + s.node_id] = (self._on_tpdo2, i)
+        for i, (s, lay) in enumerate(zip(self.scales, self.layouts, strict=True)):
+            table[lay.statusword.cob_id] = (self._on_tpdo1, i)
+            if self.velocity_feedback and lay.velocity_actual is not None:
+                table[lay.velocity_actual.cob_id] = (self._on_tpdo2, i)
+            for other in lay.other_tpdos:       # mapped for the bus log; the master reads none
+                table[other.cob_id] = (self._on_other_tpdo, i)
             table[COB_HEARTBEAT + s.node_id] = (self._on_canopen_frame, i)
             table[COB_EMCY + s.node_id] = (self._on_canopen_frame, i)
         return table
 
     @classmethod
-    def from_config(cls, cfg) -> "CiA402Drives":
-        """Open the bus of ``cfg.bus`` (any python-can interface) and own it."""
+    def from_config(cls, cfg, *, bus_log: Path | None = None) -> "CiA402Drives":
+        """Open the bus of ``cfg.bus`` (any python-can interface, every key of the section
+        passed on) and own it; each axis's node from its own EDS.  With ``bus_log`` every
+        frame sent and received is written there (candump -L format) by a writer thread
+        (:class:`.buslog.BusLog`), off the loop's thread.  A bus that cannot be opened
+        raises :class:`DriveError` with one line naming the interface and what to check."""
         try:
-            bus = can.Bus(interface=cfg.bus.interface, channel=cfg.bus.channel,
-                          bitrate=cfg.bus.bitrate)
-        except (can.CanError, OSError, ValueError, ImportError) as exc:
-            raise DriveError(f"cannot open CAN bus interface {cfg.bus.interface!r} channel "
-                             f"{cfg.bus.channel!r} at {cfg.bus.bitrate} bit/s: {exc}") from None
-        return cls(cfg, bus, own_bus=True)
+            bus = open_bus(cfg.bus)
+        except BusOpenError as exc:
+            raise DriveError(str(exc)) from None
+        if bus_log is not None:
+            from .buslog import BusLog, LoggingBus
+
+            bus = LoggingBus(bus, BusLog(bus_log, log_channel(cfg.bus.channel)))
+        try:
+            return cls(cfg, bus, own_bus=True)
+        except BaseException:
+            bus.shutdown()
+            raise
 
     def _node_label(self, i: int) -> str:
         s = self.scales[i]
@@ -913,12 +941,14 @@ class CiA402Drives(_BringUp, _Stops, Drives):
         """One cycle's frames; raises can.CanError at the first that fails."""
         if self._beat_due():
             self._send_heartbeat()
-        for msg, cw, target in zip(self._rpdo1, controlwords, self._targets_counts, strict=True):
-            _RPDO1.pack_into(msg.data, 0, cw, target)
+        for msg, (cw_at, target_at), cw, target in zip(self._rpdo1, self._rpdo1_offsets, controlwords,
+                                                        self._targets_counts, strict=True):
+            _U16.pack_into(msg.data, cw_at, cw)
+            _I32.pack_into(msg.data, target_at, target)
             self.bus.send(msg)
         if self.velocity_feedforward:
-            for msg, v in zip(self._rpdo2, self._velocity_counts, strict=True):
-                _I32.pack_into(msg.data, 0, v)
+            for msg, v_at, v in zip(self._rpdo2, self._rpdo2_offsets, self._velocity_counts, strict=True):
+                _I32.pack_into(msg.data, v_at, v)
                 self.bus.send(msg)
         self.sync_tick = tick
         self.bus.send(self._sync)
@@ -1007,11 +1037,14 @@ class CiA402Drives(_BringUp, _Stops, Drives):
                                "the CAN controller reports bus-off: nothing reaches the drives")
 
     def _on_tpdo1(self, i: int, msg: can.Message) -> None:
-        if msg.dlc != _TPDO1.size:
-            self._unexpected(msg, f"TPDO1 of {self._node_label(i)} with {msg.dlc} bytes, "
-                                  f"expected {_TPDO1.size}")
+        """The feedback TPDO (statusword and position actual; TPDO1 in the default layout)."""
+        lay = self.layouts[i]
+        if msg.dlc != lay.statusword.frame_bytes:
+            self._unexpected(msg, f"feedback TPDO of {self._node_label(i)} with {msg.dlc} bytes, "
+                                  f"expected {lay.statusword.frame_bytes}")
             return
-        statusword, counts = _TPDO1.unpack_from(msg.data)
+        statusword = _U16.unpack_from(msg.data, lay.statusword.offset)[0]
+        counts = _I32.unpack_from(msg.data, lay.position_actual.offset)[0]
         self.counters["tpdo_received"] += 1
         self._feedback_counts[i] = counts
         self._feedback_seen[i] += 1
@@ -1021,12 +1054,19 @@ class CiA402Drives(_BringUp, _Stops, Drives):
         self.monitor.on_feedback(i, self.sync_tick, statusword, self.scales[i].from_counts(counts))
 
     def _on_tpdo2(self, i: int, msg: can.Message) -> None:
-        if msg.dlc != _I32.size:
-            self._unexpected(msg, f"TPDO2 of {self._node_label(i)} with {msg.dlc} bytes, "
-                                  f"expected {_I32.size}")
+        """The TPDO with velocity actual (TPDO2 in the default layout)."""
+        at = self.layouts[i].velocity_actual
+        if msg.dlc != at.frame_bytes:
+            self._unexpected(msg, f"velocity TPDO of {self._node_label(i)} with {msg.dlc} bytes, "
+                                  f"expected {at.frame_bytes}")
             return
         self.counters["tpdo_received"] += 1
-        self.monitor.on_velocity(i, self.scales[i].velocity_from_counts(_I32.unpack_from(msg.data)[0]))
+        self.monitor.on_velocity(i, self.scales[i].velocity_from_counts(
+            _I32.unpack_from(msg.data, at.offset)[0]))
+
+    def _on_other_tpdo(self, i: int, msg: can.Message) -> None:
+        """A TPDO whose objects the master does not read (mapped for the bus log): expected,
+        so not an unexpected frame; nothing in it is used."""
 
     def _on_canopen_frame(self, i: int, msg: can.Message) -> None:
         # Heartbeat and EMCY are decoded by canopen (NmtMaster, EmcyConsumer) -> callbacks below.

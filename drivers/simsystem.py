@@ -21,7 +21,7 @@ from typing import Callable, Iterable, Iterator, Sequence
 import can
 import canopen
 
-from .constants import EDS_PATH
+from .buslog import SIM_CHANNEL
 from .faults import FaultSpec, PersonalitySpec
 from .master import CiA402Drives
 from .simulator import MASTER_BUS_FAULTS, DriveSimulator, MasterBusFaults
@@ -33,7 +33,8 @@ class CanLogger:
     simulator receives every frame on the channel but its own and logs those it sends, so
     the log needs no receiver of its own.  (python-can's virtual bus deep-copies each frame
     for each receiver, ~9 us a copy, paid by the sender: a logging receiver made every
-    master send twice as dear.)"""
+    master send twice as dear.)  ``channel`` is the name every frame carries in the log
+    (``sim0``: short and the same every run, whatever the virtual channel is called)."""
 
     def __init__(self, channel: str, path: Path):
         self.path = Path(path)
@@ -50,6 +51,7 @@ class CanLogger:
             # A failed write (a full disk) loses the log, never the bus: counted and reported.
             if self.error is None:
                 try:
+                    msg.channel = self.channel
                     self.writer.on_message_received(msg)
                     self.frames += 1
                     return
@@ -124,14 +126,18 @@ class SimulatorHandle:
     def sdo_client(self) -> Iterator[Callable[[int], canopen.RemoteNode]]:
         """A CANopen client of its own on the channel while the simulator serves SDO in the
         background (to read objects back independently of the master); yields
-        ``node(node_id) -> canopen.RemoteNode`` with the simulated drive's EDS."""
+        ``node(node_id) -> canopen.RemoteNode`` with that drive's EDS (its axis's ``eds:``)."""
         net = canopen.Network(self.open_bus())
         notifier = can.Notifier(net.bus, net.listeners, timeout=0.01)
         try:
             with self.simulator.serve_in_background():
-                yield lambda node_id: net.add_node(node_id, str(EDS_PATH))
+                yield lambda node_id: net.add_node(node_id, self._eds_of(node_id))
         finally:
             notifier.stop(1.0)
+
+    def _eds_of(self, node_id: int) -> str:
+        axes = self.simulator.cfg.drives.axes
+        return next((a.eds for a in axes if a.node_id == node_id), axes[0].eds)
 
     def inject(self, spec: FaultSpec) -> None:
         self.simulator.inject(spec)
@@ -177,7 +183,7 @@ def start_simulated_system(cfg, initial_q: Sequence[float] | None = None,
     Raises :class:`.faults.FaultSpecError` for a fault or personality the simulator cannot apply.
     """
     channel = channel or f"athena-sim-{uuid.uuid4().hex[:12]}"
-    log = CanLogger(channel, log_path) if log_path is not None else None
+    log = CanLogger(SIM_CHANNEL, log_path) if log_path is not None else None
     sim_bus = can.Bus(interface="virtual", channel=channel)
     if log is not None:
         sim_bus = LoggedBus(sim_bus, log)       # sees every frame but its own, logs those too

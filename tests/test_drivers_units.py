@@ -387,7 +387,8 @@ def _package_imports(module: str) -> set[str]:
     # The simulator shares only these with the master, never the master itself.
     ("simulator", {"base", "constants", "states", "units", "faults"}),
     ("ideal", {"base", "busload", "constants", "faults", "monitor", "states", "units"}),
-    ("master", {"base", "busload", "configuration", "constants", "monitor", "states", "units"}),
+    ("master", {"base", "busload", "busopen", "buslog", "configuration", "constants", "monitor",
+                "states", "units"}),
 ])
 def test_each_module_imports_only_what_its_docstring_allows(module, allowed):
     assert _package_imports(module) <= allowed

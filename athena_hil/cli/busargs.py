@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 
-from athena_hil.config import ConfigError, RobotConfig, check_bus_load
+from athena_hil.config import ConfigError, RobotConfig, check_bus_load, config_warnings
 
 
 def _bitrate(text: str) -> int:
@@ -37,7 +37,8 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
 def apply_bus_arguments(cfg: RobotConfig, args: argparse.Namespace) -> RobotConfig:
     """``cfg`` with the bus options given on the command line applied; ``cfg`` itself when
     none was given.  A new bitrate is checked against the cyclic bus load again
-    (:class:`ConfigError` when the traffic would not fit)."""
+    (:class:`ConfigError` when the traffic would not fit), and the warnings are those of
+    the new bus."""
     changes = {name: getattr(args, name, None) for name in ("interface", "channel", "bitrate")}
     changes = {name: value for name, value in changes.items() if value is not None}
     if not changes:
@@ -48,4 +49,4 @@ def apply_bus_arguments(cfg: RobotConfig, args: argparse.Namespace) -> RobotConf
     replaced = dataclasses.replace(cfg, bus=dataclasses.replace(cfg.bus, **changes))
     if "bitrate" in changes:
         check_bus_load(replaced, key="bus.bitrate (from --bitrate)")
-    return replaced
+    return dataclasses.replace(replaced, warnings=tuple(config_warnings(replaced)))

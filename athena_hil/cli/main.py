@@ -24,6 +24,7 @@ import textwrap
 import threading
 
 from athena_hil import config as config_mod
+from athena_hil.cli.busargs import add_bus_arguments, apply_bus_arguments
 from athena_hil.config import ConfigError
 from athena_hil.shell.outcome import (
     EXIT_FAULT_STOP,
@@ -44,11 +45,13 @@ def _add_check_config(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("check-config", help="validate a robot.yaml and print it with derived values")
     p.add_argument("path", nargs="?", default=str(config_mod.DEFAULT_CONFIG_PATH))
     p.add_argument("--json", action="store_true", help="print as JSON")
+    add_bus_arguments(p)
     p.set_defaults(func=_cmd_check_config)
 
 
 def _cmd_check_config(args: argparse.Namespace) -> int:
     cfg = config_mod.load_config(args.path)
+    cfg = apply_bus_arguments(cfg, args)
     from athena_hil.derived import derived_values
 
     report = {"config": config_mod.config_as_dict(cfg), "derived": derived_values(cfg)}
@@ -316,9 +319,7 @@ def _add_sim_drives(sub: argparse._SubParsersAction) -> None:
         epilog=f"exit status: {EXIT_OK} stopped by Ctrl-C, SIGTERM or at the end of --duration-s; "
                f"{EXIT_USAGE_ERROR} bad arguments or config, or the bus cannot be opened")
     p.add_argument("--config", default=str(config_mod.DEFAULT_CONFIG_PATH), help="robot.yaml")
-    p.add_argument("-i", "--interface", help="python-can interface (default: bus.interface of the config)")
-    p.add_argument("-c", "--channel", help="CAN channel (default: bus.channel of the config)")
-    p.add_argument("-b", "--bitrate", type=int, help="bit/s (default: bus.bitrate of the config)")
+    add_bus_arguments(p)
     p.add_argument("--rate-hz", type=_finite_float, help="setpoint rate for fault times (default: config)")
     p.add_argument("--fault", action="append", default=[], metavar="KIND@TIME[:NODE][=PARAM]",
                    help="inject a fault; TIME counts from the first SYNC (repeatable)")
@@ -342,6 +343,7 @@ def _personality_names() -> list[str]:
 def _cmd_sim_drives(args: argparse.Namespace) -> int:
     import can
 
+    from athena_hil.drivers.busopen import BusOpenError, open_bus
     from athena_hil.drivers.faults import drive_traits, parse_fault, parse_personality
     from athena_hil.drivers.simulator import run_simulator
 
@@ -360,21 +362,24 @@ def _cmd_sim_drives(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise UserError(f"--personality: {exc}") from None
     _check_sim_drives_arguments(args, cfg)
-    interface = args.interface or cfg.bus.interface
-    channel = args.channel or cfg.bus.channel
-    print(f"athena-hil sim-drives: nodes {nodes} on {interface} {channel}; Ctrl-C stops",
+    cfg = apply_bus_arguments(cfg, args)
+    try:
+        bus = open_bus(cfg.bus)
+    except BusOpenError as exc:
+        raise UserError(str(exc)) from None
+    print(f"athena-hil sim-drives: nodes {nodes} on {cfg.bus.describe}; Ctrl-C stops",
           file=sys.stderr)
     stop = threading.Event()
     with _stop_on_sigterm(stop):
         try:
-            sim = run_simulator(cfg, interface=interface, channel=channel,
-                                bitrate=args.bitrate or cfg.bus.bitrate, faults=faults,
-                                personalities=personalities, initial_q=args.initial_q,
-                                duration_s=args.duration_s, stop=stop)
+            sim = run_simulator(cfg, interface=cfg.bus.interface, channel=cfg.bus.channel,
+                                faults=faults, personalities=personalities,
+                                initial_q=args.initial_q, duration_s=args.duration_s, stop=stop,
+                                bus=bus)
         except KeyboardInterrupt:
             return 0
-        except (can.CanError, OSError, ValueError, ImportError) as exc:
-            raise UserError(f"cannot run the simulator on {interface} {channel}: {exc}") from None
+        except (can.CanError, OSError, ValueError) as exc:
+            raise UserError(f"the simulator stopped on {cfg.bus.describe}: {exc}") from None
     print(f"athena-hil sim-drives: {sim.sync_count} SYNCs served", file=sys.stderr)
     return 0
 
