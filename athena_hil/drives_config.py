@@ -21,7 +21,21 @@ from typing import Any
 
 from athena_hil.drivers.constants import (
     EDS_PATH,
+    OD_ABORT_CONNECTION_OPTION,
+    OD_COB_ID_EMCY,
+    OD_COB_ID_SYNC,
+    OD_CONSUMER_HEARTBEAT,
     OD_CONTROLWORD,
+    OD_DEVICE_TYPE,
+    OD_FOLLOWING_ERROR_WINDOW,
+    OD_IDENTITY,
+    OD_INTERPOLATION_PERIOD,
+    OD_MODES_OF_OPERATION,
+    OD_MODES_OF_OPERATION_DISPLAY,
+    OD_PRODUCER_HEARTBEAT,
+    OD_QUICK_STOP_DECELERATION,
+    OD_QUICK_STOP_OPTION,
+    OD_SOFTWARE_POSITION_LIMIT,
     OD_POSITION_ACTUAL,
     OD_RPDO_COMM_ALL,
     OD_STATUSWORD,
@@ -48,7 +62,16 @@ MAX_DEMAND_LATENCY_SYNCS = 32
 MASTER_WRITES = (OD_CONTROLWORD, OD_TARGET_POSITION, OD_VELOCITY_OFFSET)
 PDO_MAX_BITS = 64
 _OBJECT_TEXT = re.compile(r"^(?:0x)?([0-9a-f]{4})(?::(?:0x)?([0-9a-f]{1,2}))?$", re.IGNORECASE)
-_WRITABLE = ("rw", "wo", "rww", "rwr")
+_WRITABLE = ("rw", "rww", "rwr")     # and readable: each write is read back
+#: The objects the standard start-up configuration reads or writes (index, subindex).
+STANDARD_OBJECTS = (
+    (OD_DEVICE_TYPE, 0), (OD_COB_ID_SYNC, 0), (OD_COB_ID_EMCY, 0), (OD_MODES_OF_OPERATION, 0),
+    (OD_MODES_OF_OPERATION_DISPLAY, 0), (OD_INTERPOLATION_PERIOD, 1), (OD_INTERPOLATION_PERIOD, 2),
+    (OD_FOLLOWING_ERROR_WINDOW, 0), (OD_QUICK_STOP_OPTION, 0), (OD_QUICK_STOP_DECELERATION, 0),
+    (OD_SOFTWARE_POSITION_LIMIT, 1), (OD_SOFTWARE_POSITION_LIMIT, 2), (OD_ABORT_CONNECTION_OPTION, 0),
+    (OD_CONSUMER_HEARTBEAT, 1), (OD_PRODUCER_HEARTBEAT, 0), (OD_STATUSWORD, 0), (OD_CONTROLWORD, 0))
+#: The homing objects (0x607C offset, 0x6098 method, 0x6099 speeds, 0x609A acceleration).
+HOMING_OBJECTS = ((0x607C, 0), (0x6098, 0), (0x6099, 1), (0x6099, 2), (0x609A, 0))
 
 
 @dataclass(frozen=True)
@@ -399,7 +422,43 @@ def check_pdo_layout(sec: Section, key: str, maps: tuple[PdoMap, ...], velocity_
                             f"0x{index:04X} only with drives.{name}: true")
 
 
-def _parse_axis(sec: Section, i: int, item: Any, base_dir: Path) -> AxisDrive:
+def default_pdo_layout(velocity_feedforward: bool, velocity_feedback: bool) -> tuple[tuple[str, int, tuple[int, ...]], ...]:
+    """The layout used without ``pdo:``, as (kind, number, object indices)."""
+    layout = [("RPDO", 1, (OD_CONTROLWORD, OD_TARGET_POSITION)),
+              ("TPDO", 1, (OD_STATUSWORD, OD_POSITION_ACTUAL))]
+    if velocity_feedforward:
+        layout.append(("RPDO", 2, (OD_VELOCITY_OFFSET,)))
+    if velocity_feedback:
+        layout.append(("TPDO", 2, (OD_VELOCITY_ACTUAL,)))
+    return tuple(layout)
+
+
+def _check_eds_has(a: Section, od, eds: Path, axis: AxisDrive, flags: tuple[bool, bool]) -> None:
+    """The EDS has every object the standard configuration, the identity check, the homing and
+    (without ``pdo:``) the default PDO layout use."""
+    needed = list(STANDARD_OBJECTS)
+    if axis.identity is not None:
+        needed += [(OD_IDENTITY, 1), (OD_IDENTITY, 2)]
+    if axis.homing is not None:
+        needed += list(HOMING_OBJECTS)
+    for index, sub in needed:
+        if _variable(od, index, sub) is None:
+            raise a.error("eds", str(eds), f"an EDS with 0x{index:04X}:{sub:02X}, which the "
+                          "master uses on every drive (docs/configuration.md lists them)")
+    if axis.pdo is not None:
+        return
+    for kind, number, indices in default_pdo_layout(*flags):
+        comm = (OD_RPDO_COMM_ALL if kind == "RPDO" else OD_TPDO_COMM_ALL)[number - 1]
+        for index in indices:
+            var = _variable(od, index, 0)
+            ok = var is not None and _pdo_directions(var)[0 if kind == "TPDO" else 1]
+            if not ok or comm + PDO_MAPPING_OFFSET not in od:
+                raise a.error("eds", str(eds), f"an EDS whose {kind}{number} can carry "
+                              f"0x{index:04X} (the default PDO layout); or give this axis a pdo: layout")
+
+
+def _parse_axis(sec: Section, i: int, item: Any, base_dir: Path,
+                flags: tuple[bool, bool]) -> AxisDrive:
     a = Section(sec.source, f"{sec.path('axes')}[{i}]", item)
     name = a.string("name")
     if name != AXIS_NAMES[i]:
@@ -419,6 +478,7 @@ def _parse_axis(sec: Section, i: int, item: Any, base_dir: Path) -> AxisDrive:
         acceleration_counts_per_unit=(a.number("acceleration_counts_per_unit", positive=True)
                                       if a.has("acceleration_counts_per_unit") else None))
     a.finish()
+    _check_eds_has(a, od, eds, axis, flags)
     return axis
 
 
@@ -428,7 +488,8 @@ def parse_drives(root: Section, base_dir: Path) -> DrivesConfig:
     raw_axes = sec.raw("axes")
     if not isinstance(raw_axes, list) or len(raw_axes) != len(AXIS_NAMES):
         raise sec.error("axes", raw_axes, f"a list of exactly {len(AXIS_NAMES)} axes (q1..q4)")
-    axes = [_parse_axis(sec, i, item, base_dir) for i, item in enumerate(raw_axes)]
+    flags = (sec.boolean("velocity_feedforward"), sec.boolean("velocity_feedback", default=False))
+    axes = [_parse_axis(sec, i, item, base_dir, flags) for i, item in enumerate(raw_axes)]
     ids = [ax.node_id for ax in axes]
     if len(set(ids)) != len(ids):
         raise sec.error("axes", ids, "distinct node ids")
