@@ -34,6 +34,7 @@ from athena_hil.core.kinematics import FKError, Kinematics
 from athena_hil.inputs.scenario import ScenarioError
 from athena_hil.inputs.sources import INPUT_KINDS, InputError, InputSource, make_input
 from athena_hil.shell import outcome as outcome_mod
+from athena_hil.shell.homing import add_homing_arguments, homing_gate
 from athena_hil.shell.realtime import apply_realtime
 from athena_hil.shell.recorder import Recorder, RecorderError
 from athena_hil.shell.timebase import FixedRateScheduler, MonotonicClock, SteppedClock
@@ -107,6 +108,7 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                         f"{RECORD_LIMIT_BYTES / 1e9:g} GB of estimated records, or without a "
                         "duration")
     add_bus_arguments(p)
+    add_homing_arguments(p)
 
 
 # --------------------------------------------------------------------------- the plan
@@ -425,6 +427,7 @@ def _start_drives(args, plan: RunPlan, out: Path):
         except DriveError as exc:
             raise StartRefused(str(exc), "drive") from None
         closer, can_log = drives.close, drives.bus.log
+    drives.before_configure = homing_gate(cfg, args)
     try:
         drives.configure()
         q_meas = drives.measure(0)

@@ -193,8 +193,8 @@ def main() -> None:
 
     syntax("unclosed_bracket", "  breakpoints: [0.1, 0.6]", "  breakpoints: [0.1, 0.6",
            lambda s: s.index("[") + 1, "a flow sequence")
-    syntax("unclosed_brace", "    - {name: q1, node_id: 1, counts_per_unit: 1000.0,   sign: 1, offset_counts: 0}",
-           "    - {name: q1, node_id: 1, counts_per_unit: 1000.0,   sign: 1, offset_counts: 0",
+    syntax("unclosed_brace", "    - {name: q4, node_id: 4, counts_per_unit: 100000.0, sign: 1, offset_counts: 0, homing: {method: 37, offset: 0.0, timeout_s: 2.0}}",
+           "    - {name: q4, node_id: 4, counts_per_unit: 100000.0, sign: 1, offset_counts: 0, homing: {method: 37, offset: 0.0, timeout_s: 2.0}",
            lambda s: s.index("{") + 1, "a flow mapping")
     # one space too many: "l2_mm:" becomes a continuation of l1's value, its colon illegal
     syntax("bad_indentation", "  l2_mm: 150.0", "   l2_mm: 150.0",

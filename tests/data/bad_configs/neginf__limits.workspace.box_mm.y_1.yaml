@@ -59,12 +59,35 @@ drives:
   fault_reset_on_start: false
   demand_latency_syncs: 1
   axes:
-  - {name: q1, node_id: 1, counts_per_unit: 1000.0, sign: 1, offset_counts: 0}
-  - {name: q2, node_id: 2, counts_per_unit: 1000.0, sign: 1, offset_counts: 0}
-  - {name: q3, node_id: 3, counts_per_unit: 100000.0, sign: 1, offset_counts: 0}
-  - {name: q4, node_id: 4, counts_per_unit: 100000.0, sign: 1, offset_counts: 0}
+  - name: q1
+    node_id: 1
+    counts_per_unit: 1000.0
+    sign: 1
+    offset_counts: 0
+    homing: {method: 21, offset: 2.0, speed_switch: 20.0, speed_zero: 2.0, acceleration: 200.0,
+      timeout_s: 15.0}
+  - name: q2
+    node_id: 2
+    counts_per_unit: 1000.0
+    sign: 1
+    offset_counts: 0
+    homing: {method: 19, offset: -145.0, speed_switch: 20.0, speed_zero: 2.0, acceleration: 200.0,
+      timeout_s: 15.0}
+  - name: q3
+    node_id: 3
+    counts_per_unit: 100000.0
+    sign: 1
+    offset_counts: 0
+    homing: {method: 37, offset: 0.9, timeout_s: 2.0}
+  - name: q4
+    node_id: 4
+    counts_per_unit: 100000.0
+    sign: 1
+    offset_counts: 0
+    homing: {method: 37, offset: 0.0, timeout_s: 2.0}
 bus: {interface: socketcan, channel: can0, bitrate: 1000000}
 simulator:
   max_velocity: [100.0, 100.0, 3.0, 6.0]
   max_acceleration: [2000.0, 2000.0, 60.0, 120.0]
   bandwidth_hz: 30.0
+  home_switch: [2.0, -145.0, 0.0, 0.0]

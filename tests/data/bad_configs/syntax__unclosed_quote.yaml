@@ -1,4 +1,4 @@
-# expect: line 116, column 12 | a quoted scalar
+# expect: line 121, column 12 | a quoted scalar
 # ATHENA parallel robot for pancreatic MIS: the robot as the bridge sees it.
 #
 # Defaults are the paper's case study (Section 4). Every key carries its
@@ -106,10 +106,15 @@ drives:
   demand_latency_syncs: 1      # following check: target of SYNC k - 1 against feedback of SYNC k
   # identity: {vendor_id: 0x0000009A, product_code: 0x00030924}   # 0x1018 every drive must report
   axes:
-    - {name: q1, node_id: 1, counts_per_unit: 1000.0,   sign: 1, offset_counts: 0}   # counts/mm
-    - {name: q2, node_id: 2, counts_per_unit: 1000.0,   sign: 1, offset_counts: 0}   # counts/mm
-    - {name: q3, node_id: 3, counts_per_unit: 100000.0, sign: 1, offset_counts: 0}   # counts/rad
-    - {name: q4, node_id: 4, counts_per_unit: 100000.0, sign: 1, offset_counts: 0}   # counts/rad
+    # homing: none (absolute encoder) or a CiA 402 method (0x6098) with the position the axis
+    # reads at home (offset, 0x607C), speeds and acceleration in axis units; docs/bring-up.md.
+    - {name: q1, node_id: 1, counts_per_unit: 1000.0,   sign: 1, offset_counts: 0,    # counts/mm
+       homing: {method: 21, offset: 2.0, speed_switch: 20.0, speed_zero: 2.0, acceleration: 200.0, timeout_s: 15.0}}
+    - {name: q2, node_id: 2, counts_per_unit: 1000.0,   sign: 1, offset_counts: 0,    # counts/mm
+       homing: {method: 19, offset: -145.0, speed_switch: 20.0, speed_zero: 2.0, acceleration: 200.0, timeout_s: 15.0}}
+    - {name: q3, node_id: 3, counts_per_unit: 100000.0, sign: 1, offset_counts: 0,    # counts/rad
+       homing: {method: 37, offset: 0.9, timeout_s: 2.0}}
+    - {name: q4, node_id: 4, counts_per_unit: 100000.0, sign: 1, offset_counts: 0, homing: {method: 37, offset: 0.0, timeout_s: 2.0}}   # counts/rad
 
 bus:                       # passed to python-can's can.Bus(...)
   interface: socketcan
@@ -120,3 +125,6 @@ simulator:                 # drivers/simulator.py motor model, per axis (mm or r
   max_velocity: [100.0, 100.0, 3.0, 6.0]
   max_acceleration: [2000.0, 2000.0, 60.0, 120.0]
   bandwidth_hz: 30.0
+  # Home switch edge per axis (q1 q2 q3 q4, mm or rad), as the methods above expect it:
+  # q1 (21) active at and below 2 mm, q2 (19) active at and above -145 mm; q3, q4 unused (37).
+  home_switch: [2.0, -145.0, 0.0, 0.0]
