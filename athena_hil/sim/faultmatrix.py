@@ -70,11 +70,14 @@ FAULT_TICK_TOLERANCE = 1e-9
 CLEARANCE_USED = 0.2
 CW_QUICK_STOP = 0x02
 COB_SYNC = 0x080
+#: A start interrupted by SIGINT/SIGTERM before the loop's first cycle (no outcome in summary.json).
+INTERRUPTED = "interrupted"
 # The exit status of ``athena-hil run`` for each outcome a row can expect.
 EXIT_OF_OUTCOME = {outcome_mod.COMPLETED: outcome_mod.EXIT_OK,
                    outcome_mod.OPERATOR_STOP: outcome_mod.EXIT_OK,
                    outcome_mod.FAULT_STOP: outcome_mod.EXIT_FAULT_STOP,
-                   outcome_mod.REFUSED: outcome_mod.EXIT_REFUSED}
+                   outcome_mod.REFUSED: outcome_mod.EXIT_REFUSED,
+                   INTERRUPTED: outcome_mod.EXIT_INTERRUPTED}
 # Overruns in a row the real-time signal rows allow: on a busy machine the loop may stall
 # for many periods, and those rows are about the signal, not an overrun stop.
 SIGNAL_ROW_OVERRUNS = 1_000_000
@@ -878,7 +881,7 @@ def case_sdo_refuse() -> Case:
         row.observed = f"refused (exit {rec.code}): {msg[:90]}; no RPDO, no SYNC on the bus"
     return Case("sdo_refuse@0:3=0x6065", "sdo_refused",
                 "the run refuses to start, names node 3 and 0x6065; nothing sent to move", run,
-                fast=True, outcome=outcome_mod.REFUSED)
+                fast=True, outcome=outcome_mod.REFUSED, end=EndExpectation.NEVER_ENABLED)
 
 
 # ---- kinematics: forced det(A) sign change
@@ -1278,6 +1281,9 @@ def all_cases(ctx: Context) -> list[Case]:
     cases += [_boundary_case(b) for b in boundaries(ctx)]
     cases += [case_signal(signal.SIGINT), case_signal(signal.SIGTERM), case_start_pose(),
               case_foreign_frames(), case_sdo_refuse()]
+    from athena_hil.sim.matrix_cases import slide_cases, startup_signal_cases
+
+    cases += startup_signal_cases() + slide_cases()
     return cases
 
 
