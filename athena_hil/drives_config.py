@@ -550,7 +550,7 @@ def parse_bus(root: Section) -> BusConfig:
     bitrate (always: the bus-load check needs it) and any further ``can.Bus`` keyword."""
     b = root.section("bus")
     own = b.boolean("use_python_can_config", default=False)
-    interface = b.string("interface", default=None if own else ...)
+    interface = b.string("interface") if b.has("interface") or not own else None
     channel = b.raw("channel", None if own else ...)
     if channel is not None and (isinstance(channel, (bool, list, dict)) or str(channel) == ""):
         raise b.error("channel", channel, "a channel name or number (can0, vcan0, PCAN_USBBUS1, 0)")
