@@ -8,22 +8,36 @@ mean, median, p99, p999 and max (a cyclictest-like table, or JSON):
 - ``period_jitter_us``: ``wake_ns[i] - wake_ns[i-1]`` minus the nominal period,
   for consecutive cycles only (pairs across a skipped deadline are left out
   and counted in ``period_pairs_excluded``);
-- ``compute_us``: ``sent_ns - wake_ns``, from the wake-up to the SYNC having
-  been written (input, every stage, the setpoint and SYNC writes; not the
-  recording);
+- ``compute_us``: from the wake-up to the cycle's setpoint being ready:
+  ``sent_ns - wake_ns`` under ``loop.send_policy: after_compute`` (input, every
+  stage, the setpoint and SYNC writes; not the recording), ``compute_done_ns -
+  wake_ns`` under ``deadline`` (the previous cycle's frames and rows, then input
+  and every stage);
+- ``sync_delay_us``: ``sent_ns - sync_deadline_ns``, from the deadline of the
+  wake-up that sent the cycle's frames to its SYNC having been written: the
+  wake latency and the compute under ``after_compute``, the wake latency and the
+  frames' writes alone under ``deadline``;
 - ``sync_jitter_us``: the interval between consecutive SYNC frames (0x080) of
   ``can.log`` minus the nominal period, in the loop's cyclic phase only (SYNCs
-  from the first cycle's wake-up to the last one's send), between SYNCs of
-  consecutive cycles only (others counted in ``sync_pairs_excluded``);
+  from the first wake-up to the last cycle's send), between SYNCs of consecutive
+  wake-ups only (others counted in ``sync_pairs_excluded``);
 - ``input_delay_ms``: from each new input change (``input_change_ns`` of a
   sampled cycle that differs from the previous one) to the first RPDO1 frame
-  of that cycle: from ``can.log`` in real-time runs, ``compute_done_ns`` in
-  stepped runs (the log's wall-clock timestamps do not follow a simulated
-  clock); ``input_delay_source`` says which.
+  that carried that cycle's setpoint: from ``can.log`` in real-time runs (the
+  frames after ``compute_done_ns`` under ``after_compute``; those of the next
+  wake-up's SYNC under ``deadline``), ``compute_done_ns`` (``after_compute``) or
+  ``sent_ns`` (``deadline``) in stepped runs (the log's wall-clock timestamps do
+  not follow a simulated clock); ``input_delay_source`` says which.
+
+The send policy is read from ``timing.csv``: ``sync_deadline_ns`` equal to
+``deadline_ns`` is ``after_compute`` (also a record without that column), the next
+wake-up's deadline is ``deadline``; ``send_policy`` in the output says which.
 
 Beside them: ``cycles``, ``overruns``, ``skipped_deadlines``,
-``nominal_period_us`` and ``note2_estimate_ms`` = T_S + t_s + median compute,
-the paper's Note 2 estimate of d_I, next to the measured delay.
+``nominal_period_us`` and ``note2_estimate_ms``, the paper's Note 2 estimate of
+d_I next to the measured delay: T_S + t_s + median compute under
+``after_compute``; T_S + 2 t_s + median ``sync_delay_us`` under ``deadline`` (the
+frames of a cycle wait one period for the next wake-up).
 
 Where the drives went, beside where they were sent (``trajectory.csv`` and
 ``summary.json``): ``tip_deviation_mm``, the same statistics of the distance
@@ -69,6 +83,9 @@ SUMMARY_FILE = "summary.json"
 CAN_LOG_FILE = "can.log"
 TIMING_COLUMNS = ("tick", "deadline_ns", "wake_ns", "compute_done_ns", "sent_ns", "frames_sent",
                   "input_sampled", "input_change_ns", "input_age_ns", "reports_drained")
+#: The column of the send policy; a record without it sent every cycle after its compute.
+SYNC_DEADLINE_COLUMN = "sync_deadline_ns"
+AFTER_COMPUTE, DEADLINE = "after_compute", "deadline"     # loop.send_policy
 SYNC_ID = 0x080
 RPDO1_IDS = range(0x201, 0x280)        # 0x200 + node id 1..127 (CiA 301 predefined set)
 # can.log (candump) timestamps have 1 µs resolution; a frame may appear up to that
@@ -81,14 +98,16 @@ MEDIAN_METHOD = "middle sample (mean of the two middle samples for an even count
 RECORDS = {
     "wake_latency_us": ("us", 1e3, "wake latency"),
     "period_jitter_us": ("us", 1e3, "period jitter"),
-    "compute_us": ("us", 1e3, "compute (wake->SYNC)"),
+    "compute_us": ("us", 1e3, "compute (wake->setpoint)"),
+    "sync_delay_us": ("us", 1e3, "deadline->SYNC"),
     "sync_jitter_us": ("us", 1e3, "SYNC jitter (bus)"),
     "input_delay_ms": ("ms", 1e6, "input delay"),
 }
 STAT_KEYS = ("min", "mean", "median", "p99", "p999", "max")
 NOT_MEASURED_STEPPED = "not measured (stepped clock)"
 #: The records a stepped run cannot measure: they need the wall clock.
-WALL_CLOCK_RECORDS = ("wake_latency_us", "period_jitter_us", "compute_us", "sync_jitter_us")
+WALL_CLOCK_RECORDS = ("wake_latency_us", "period_jitter_us", "compute_us", "sync_delay_us",
+                      "sync_jitter_us")
 
 
 class StatsError(Exception):
@@ -243,7 +262,7 @@ def load_summary(path: Path) -> dict:
 
 @dataclass(frozen=True)
 class TimingRows:
-    """timing.csv as integer columns (ns on the loop clock)."""
+    """timing.csv as integer columns (ns on the loop clock) and the send policy it shows."""
     tick: list[int]
     deadline_ns: list[int]
     wake_ns: list[int]
@@ -251,6 +270,8 @@ class TimingRows:
     sent_ns: list[int]
     input_sampled: list[int]
     input_change_ns: list[int]
+    sync_deadline_ns: list[int]
+    send_policy: str = AFTER_COMPUTE
 
 
 def load_timing(path: Path, period_ns: int) -> TimingRows:
@@ -264,6 +285,8 @@ def load_timing(path: Path, period_ns: int) -> TimingRows:
         raise RunRecordError(f"{path}: no cycles recorded (an empty run)")
     names = ("tick", "deadline_ns", "wake_ns", "compute_done_ns", "sent_ns",
              "input_sampled", "input_change_ns")
+    if SYNC_DEADLINE_COLUMN in rows[0]:
+        names += (SYNC_DEADLINE_COLUMN,)
     cols: dict[str, list[int]] = {n: [] for n in names}
     for i, row in enumerate(rows):
         for n in names:
@@ -273,7 +296,8 @@ def load_timing(path: Path, period_ns: int) -> TimingRows:
             except ValueError:
                 raise RunRecordError(f"{path}: line {i + 2}: {n} = {text!r}, expected an "
                                      "integer") from None
-    t = TimingRows(**cols)
+    cols.setdefault(SYNC_DEADLINE_COLUMN, cols["deadline_ns"])
+    t = TimingRows(**cols, send_policy=_send_policy(path, cols))
     for i in range(len(rows)):
         line = i + 2
         d, w, c, s = t.deadline_ns[i], t.wake_ns[i], t.compute_done_ns[i], t.sent_ns[i]
@@ -298,6 +322,22 @@ def load_timing(path: Path, period_ns: int) -> TimingRows:
                 f"{path}: line {line}: deadline gap of {gap} ns is not a multiple of the period "
                 f"{period_ns} ns (setpoint_period_s of summary.json)")
     return t
+
+
+def _send_policy(path: Path, cols: dict[str, list[int]]) -> str:
+    """The send policy the rows show: every SYNC on the cycle's own deadline (after_compute),
+    or every one on a later deadline, after the cycle's compute and before its send (deadline)."""
+    own = [sd == d for sd, d in zip(cols[SYNC_DEADLINE_COLUMN], cols["deadline_ns"], strict=True)]
+    if all(own):
+        return AFTER_COMPUTE
+    for i, (c, sd, s) in enumerate(zip(cols["compute_done_ns"], cols[SYNC_DEADLINE_COLUMN],
+                                       cols["sent_ns"], strict=True)):
+        if own[i] or not c <= sd <= s:
+            raise RunRecordError(
+                f"{path}: line {i + 2}: expected compute_done_ns <= {SYNC_DEADLINE_COLUMN} <= "
+                f"sent_ns in every row (send policy deadline) or {SYNC_DEADLINE_COLUMN} = "
+                f"deadline_ns in every row (after_compute), found {c}, {sd}, {s}")
+    return DEADLINE
 
 
 def load_bus_times(path: Path, offset_ns: int) -> tuple[list[int], list[int]]:
@@ -347,27 +387,51 @@ def load_bus_times(path: Path, offset_ns: int) -> tuple[list[int], list[int]]:
 
 
 # --------------------------------------------------------------------------- analysis
-def _cycle_of(wake_ns: list[int], t_ns: int) -> int:
-    """Index of the cycle a frame at loop time ``t_ns`` belongs to (-1: before the first)."""
-    return bisect.bisect_right(wake_ns, t_ns + LOG_RESOLUTION_NS) - 1
+@dataclass(frozen=True, slots=True)
+class SendSlots:
+    """The SYNCs the loop sent in its cyclic phase, in order, each with its deadline and the
+    window it was written in.  A frame at loop time t belongs to the last slot that began at
+    or before it (``begin_ns``).  Under the deadline policy the first slot is wake-up 0's,
+    the start setpoint's, which no row records."""
+    begin_ns: list[int]       # the slot begins (a later frame is not the slot before's)
+    deadline_ns: list[int]    # the deadline of the wake-up that sent it
+    lo_ns: list[int]          # its SYNC is written within lo_ns..hi_ns
+    hi_ns: list[int]
+    rows: list[int]           # the timing.csv row whose setpoint the slot carried (-1: the start)
+
+    @classmethod
+    def of(cls, t: TimingRows) -> "SendSlots":
+        n = len(t.tick)
+        if t.send_policy == AFTER_COMPUTE:
+            return cls(t.wake_ns, t.deadline_ns, t.compute_done_ns, t.sent_ns, list(range(n)))
+        # deadline: the SYNC of a row's setpoint goes out at the wake-up of sync_deadline_ns,
+        # after the row's compute; wake-up 0 sent the start setpoint before row 0's compute.
+        return cls([t.wake_ns[0], *t.sync_deadline_ns], [t.deadline_ns[0], *t.sync_deadline_ns],
+                   [t.wake_ns[0], *t.sync_deadline_ns], [t.compute_done_ns[0], *t.sent_ns],
+                   [-1, *range(n)])
+
+    def slot_of(self, t_ns: int) -> int:
+        """Index of the slot a frame at loop time ``t_ns`` belongs to (-1: before the first)."""
+        return bisect.bisect_right(self.begin_ns, t_ns + LOG_RESOLUTION_NS) - 1
 
 
 def _sync_jitter(t: TimingRows, sync_ns: list[int], period_ns: int) -> tuple[list[int], dict]:
+    slots = SendSlots.of(t)
     first = t.wake_ns[0] - LOG_RESOLUTION_NS
     last = t.sent_ns[-1] + LOG_RESOLUTION_NS
     cyclic = [s for s in sync_ns if first <= s <= last]
     samples, excluded, outside = [], 0, 0
-    prev_cycle = prev_t = None
+    prev_slot = prev_t = None
     for s in cyclic:
-        i = _cycle_of(t.wake_ns, s)
-        if not t.compute_done_ns[i] - LOG_RESOLUTION_NS <= s <= t.sent_ns[i] + LOG_RESOLUTION_NS:
+        i = slots.slot_of(s)
+        if not slots.lo_ns[i] - LOG_RESOLUTION_NS <= s <= slots.hi_ns[i] + LOG_RESOLUTION_NS:
             outside += 1
-        if prev_cycle is not None:
-            if i == prev_cycle + 1 and t.deadline_ns[i] - t.deadline_ns[prev_cycle] == period_ns:
+        if prev_slot is not None:
+            if i == prev_slot + 1 and slots.deadline_ns[i] - slots.deadline_ns[prev_slot] == period_ns:
                 samples.append(s - prev_t - period_ns)
             else:
                 excluded += 1
-        prev_cycle, prev_t = i, s
+        prev_slot, prev_t = i, s
     return samples, {"sync_frames_cyclic": len(cyclic), "sync_frames_total": len(sync_ns),
                      "sync_pairs_excluded": excluded, "sync_outside_cycle_window": outside}
 
@@ -385,15 +449,22 @@ def _new_changes(t: TimingRows) -> list[int]:
 
 def _input_delay(t: TimingRows, rows: list[int], rpdo_ns: list[int] | None,
                  period_ns: int) -> tuple[list[int], int]:
-    """Delays (ns) from each change to the cycle's first RPDO1; and how many had none."""
+    """Delays (ns) from each change to the first RPDO1 that carried the cycle's setpoint; and
+    how many had none.  after_compute: the frames after the cycle's compute, before the next
+    wake-up; deadline: those of the SYNC at the wake-up of sync_deadline_ns."""
     delays, unmatched = [], 0
+    deadline = t.send_policy == DEADLINE
     for i in rows:
         change = t.input_change_ns[i]
         if rpdo_ns is None:
-            delays.append(t.compute_done_ns[i] - change)
+            delays.append((t.sent_ns[i] if deadline else t.compute_done_ns[i]) - change)
             continue
-        lo = t.compute_done_ns[i] - LOG_RESOLUTION_NS
-        hi = t.wake_ns[i + 1] if i + 1 < len(t.wake_ns) else t.compute_done_ns[i] + period_ns
+        if deadline:
+            lo = t.sync_deadline_ns[i] - LOG_RESOLUTION_NS
+            hi = t.sent_ns[i] + LOG_RESOLUTION_NS + 1
+        else:
+            lo = t.compute_done_ns[i] - LOG_RESOLUTION_NS
+            hi = t.wake_ns[i + 1] if i + 1 < len(t.wake_ns) else t.compute_done_ns[i] + period_ns
         j = bisect.bisect_left(rpdo_ns, lo)
         if j < len(rpdo_ns) and rpdo_ns[j] < hi:
             delays.append(rpdo_ns[j] - change)
@@ -411,7 +482,7 @@ def analyse_run(run_dir: Path) -> TimingReport:
     period_ns = round(summary["setpoint_period_s"] * 1e9)
     t = load_timing(run_dir / TIMING_FILE, period_ns)
     warnings = _count_warnings(run_dir, summary, len(t.tick))
-    wake, jitter, compute, deadlines = _cycle_records(t, period_ns, summary["real_time"])
+    wake, jitter, compute, sync_delay, deadlines = _cycle_records(t, period_ns, summary["real_time"])
     if summary["ended"] and deadlines.skipped != summary["skipped_deadlines"]:
         warnings.append(f"{run_dir / TIMING_FILE} shows {deadlines.skipped} skipped deadlines, "
                         f"{SUMMARY_FILE} counts {summary['skipped_deadlines']}")
@@ -422,14 +493,15 @@ def analyse_run(run_dir: Path) -> TimingReport:
         "skipped_deadlines": deadlines.skipped,
         "nominal_period_us": period_ns / 1e3,
         "period_pairs_excluded": deadlines.pairs_excluded,
+        "send_policy": t.send_policy,
     }
     if summary["real_time"]:
         sync, delay, bus_scalars = _bus_records(run_dir, summary, t, changes, period_ns, warnings)
     else:
         sync, delay, bus_scalars = _stepped_bus_records(t, changes, period_ns)
     scalars.update(bus_scalars)
-    records = {r.name: r for r in (wake, jitter, compute, sync, delay)}
-    scalars.update(_note2(summary, compute))
+    records = {r.name: r for r in (wake, jitter, compute, sync_delay, sync, delay)}
+    scalars.update(_note2(summary, t.send_policy, compute, sync_delay))
     scalars.update(_measured_tip(run_dir, summary))
     return TimingReport(run_dir, records, scalars, tuple(warnings))
 
@@ -484,8 +556,9 @@ class DeadlineGaps:
 
 
 def _cycle_records(t: TimingRows, period_ns: int,
-                   real_time: bool) -> tuple[Record, Record, Record, DeadlineGaps]:
-    """Wake latency, period jitter and compute time (wall-clock runs only) and the gaps."""
+                   real_time: bool) -> tuple[Record, Record, Record, Record, DeadlineGaps]:
+    """Wake latency, period jitter, compute time and deadline-to-SYNC (wall-clock runs only)
+    and the gaps."""
     jitter, pairs_excluded, skipped = [], 0, 0
     for i in range(1, len(t.tick)):
         steps = (t.deadline_ns[i] - t.deadline_ns[i - 1]) // period_ns
@@ -499,15 +572,25 @@ def _cycle_records(t: TimingRows, period_ns: int,
         why = "the simulated clock jumps to each deadline and stands still while a cycle computes"
         return (Record.not_measured("wake_latency_us", why),
                 Record.not_measured("period_jitter_us", why),
-                Record.not_measured("compute_us", why), gaps)
+                Record.not_measured("compute_us", why),
+                Record.not_measured("sync_delay_us", why), gaps)
     wake = [w - d for w, d in zip(t.wake_ns, t.deadline_ns, strict=True)]
-    compute = [s - w for s, w in zip(t.sent_ns, t.wake_ns, strict=True)]
+    if t.send_policy == DEADLINE:
+        ready, ready_source = t.compute_done_ns, ("timing.csv compute_done_ns - wake_ns (wake-up "
+                                                  "to setpoint computed; its SYNC goes out at the "
+                                                  "next wake-up)")
+    else:
+        ready, ready_source = t.sent_ns, "timing.csv sent_ns - wake_ns (wake-up to SYNC written)"
+    compute = [c - w for c, w in zip(ready, t.wake_ns, strict=True)]
+    sync_delay = [s - sd for s, sd in zip(t.sent_ns, t.sync_deadline_ns, strict=True)]
     return (Record("wake_latency_us", tuple(wake), "timing.csv wake_ns - deadline_ns"),
             Record("period_jitter_us", tuple(jitter),
                    "timing.csv consecutive wake_ns minus the nominal period, pairs across a "
                    "skipped deadline excluded"),
-            Record("compute_us", tuple(compute),
-                   "timing.csv sent_ns - wake_ns (wake-up to SYNC written)"), gaps)
+            Record("compute_us", tuple(compute), ready_source),
+            Record("sync_delay_us", tuple(sync_delay),
+                   f"timing.csv sent_ns - {SYNC_DEADLINE_COLUMN} (the deadline of the wake-up "
+                   "that sent the cycle's frames, to its SYNC written)"), gaps)
 
 
 def _bus_records(run_dir: Path, summary: dict, t: TimingRows, changes: list[int], period_ns: int,
@@ -523,7 +606,10 @@ def _bus_records(run_dir: Path, summary: dict, t: TimingRows, changes: list[int]
                         "their cycle's compute_done_ns..sent_ns (clock offset drift?)")
     delays, unmatched = _input_delay(t, changes, rpdo_ns, period_ns)
     delay_source = (f"{CAN_LOG_FILE}: first RPDO1 (0x201..0x27F) frame of the cycle "
-                    "(at or after compute_done_ns, before the next wake-up)")
+                    + ("(at or after compute_done_ns, before the next wake-up)"
+                       if t.send_policy == AFTER_COMPUTE else
+                       f"(sent with the SYNC of the next wake-up: at or after "
+                       f"{SYNC_DEADLINE_COLUMN}, up to sent_ns)"))
     if unmatched:
         warnings.append(f"{unmatched} input changes have no RPDO1 frame in their cycle "
                         f"in {CAN_LOG_FILE}")
@@ -540,7 +626,9 @@ def _stepped_bus_records(t: TimingRows, changes: list[int],
     """A stepped run: no SYNC jitter; the input delay on the simulated clock."""
     delays, unmatched = _input_delay(t, changes, None, period_ns)
     delay_source = ("timing.csv compute_done_ns (stepped run: the first RPDO1 is written "
-                    "right after it on the simulated clock)")
+                    "right after it on the simulated clock)" if t.send_policy == AFTER_COMPUTE else
+                    "timing.csv sent_ns (stepped run: the first RPDO1 is written at the next "
+                    "wake-up, at sent_ns on the simulated clock)")
     scalars = {"input_changes": len(changes), "input_delay_unmatched": unmatched,
                "input_delay_source": delay_source}
     return (Record.not_measured("sync_jitter_us", f"the wall-clock timestamps of {CAN_LOG_FILE} "
@@ -548,15 +636,23 @@ def _stepped_bus_records(t: TimingRows, changes: list[int],
             Record("input_delay_ms", tuple(delays), delay_source), scalars)
 
 
-def _note2(summary: dict, compute: Record) -> dict:
-    """The paper's Note 2 estimate of d_I: T_S + t_s + the median compute time."""
-    method = "T_S + t_s + median compute_us (the paper's Note 2: d_I >= T_S)"
-    if not compute.measured:
+def _note2(summary: dict, send_policy: str, compute: Record, sync_delay: Record) -> dict:
+    """The paper's Note 2 estimate of d_I: T_S + t_s + the median compute time; under the
+    deadline policy T_S + 2 t_s + the median deadline-to-SYNC time (the frames of a cycle
+    wait for the next wake-up)."""
+    if send_policy == DEADLINE:
+        method = ("T_S + 2 t_s + median sync_delay_us (the paper's Note 2: d_I >= T_S; send "
+                  "policy deadline: a cycle's frames go out at the next wake-up)")
+        late_periods, rec = 2, sync_delay
+    else:
+        method = "T_S + t_s + median compute_us (the paper's Note 2: d_I >= T_S)"
+        late_periods, rec = 1, compute
+    if not rec.measured:
         return {"note2_estimate_ms": None,
-                "note2_estimate_method": f"{method}; compute_us is {NOT_MEASURED_STEPPED}"}
-    median_s = compute.stats()["median"] / 1e6
-    return {"note2_estimate_ms": (summary["input_period_s"] + summary["setpoint_period_s"]
-                                  + median_s) * 1e3,
+                "note2_estimate_method": f"{method}; {rec.name} is {NOT_MEASURED_STEPPED}"}
+    median_s = rec.stats()["median"] / 1e6
+    return {"note2_estimate_ms": (summary["input_period_s"]
+                                  + late_periods * summary["setpoint_period_s"] + median_s) * 1e3,
             "note2_estimate_method": method}
 
 
@@ -571,7 +667,7 @@ def format_table(report: TimingReport) -> str:
     lines = [
         f"run {report.run_dir}: {s['mode']}, {s['rate_hz']:g} Hz "
         f"(nominal period {s['nominal_period_us']:.3f} us)",
-        f"cycles {s['cycles']}  overruns "
+        f"send policy {s['send_policy']}  cycles {s['cycles']}  overruns "
         f"{'unknown (the run did not end)' if s['overruns'] is None else s['overruns']}  skipped deadlines "
         f"{s['skipped_deadlines']}",
         f"{'record':<18} {'unit':<4} {'count':>7} " + " ".join(f"{k:>10}" for k in STAT_KEYS),
@@ -633,7 +729,8 @@ def plot_histograms(report: TimingReport, path: Path) -> None:
             ax.hist(rec.values, bins=100, log=True)
         else:
             ax.text(0.5, 0.5, "no samples", ha="center", va="center", transform=ax.transAxes)
-    axes[-1].axis("off")
+    for ax in axes[len(report.records):]:
+        ax.axis("off")
     s = report.scalars
     fig.suptitle(f"{report.run_dir}: {s['mode']}, {s['rate_hz']:g} Hz, {s['cycles']} cycles, "
                  f"{s['overruns']} overruns")

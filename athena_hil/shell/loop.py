@@ -9,8 +9,20 @@ Every t_s the loop:
 4. sends the setpoint and the SYNC, or the quick stop, through the drives;
 5. records the cycle (:mod:`athena_hil.shell.records`) and applies the end-of-run rules.
 
+``loop.send_policy`` says when step 4 happens.  ``after_compute``: as soon as the
+cycle's compute is done, so the SYNC leaves after the compute and its jitter is the
+compute's spread.  ``deadline``: at the next wake-up, before anything else, so the
+SYNC leaves at the wake-up and its jitter is the wake-up's; the SYNC of wake-up k
+carries the setpoint of cycle k - 1, one period later.  At wake-up 0 nothing has
+been computed: its frames carry the start setpoint the drives already hold (the
+bumpless start).  Steps 4 and 5 of a cycle and its end-of-run rules always go
+together: the last cycle's setpoint, or its quick stop, goes out at its deadline
+before the drives are disabled, and a quick stop held for
+:func:`quick_stop_hold_ticks` counts from the SYNC that carried it.
+
 The loop composes; it implements no stage.  Time inside is the integer tick; the
-clock (real or stepped) only decides when a cycle starts.
+clock (real or stepped) only decides when a cycle starts.  The drives count SYNCs
+by wake-up; the cycle counts setpoints by cycle.
 """
 
 from __future__ import annotations
@@ -18,13 +30,13 @@ from __future__ import annotations
 import math
 import sys
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
+from typing import Callable, NamedTuple, Sequence
 
-from athena_hil.config import RobotConfig
+from athena_hil.config import RobotConfig, SendPolicy
 from athena_hil.core.cycle import Cycle, CycleInput, CycleResult, StageProbe
 from athena_hil.core.kinematics import Kinematics
 from athena_hil.core.watchdog import StopKind, WatchdogEvent, WatchdogState
-from athena_hil.drivers.base import SetpointRefused
+from athena_hil.drivers.base import AxisFeedback, SetpointRefused
 from athena_hil.inputs.sources import InputSample, InputSource
 from athena_hil.shell.recorder import Recorder
 from athena_hil.shell.records import EVENTS_STREAM, TIMING_STREAM, TRAJECTORY_STREAM, EventRow, TimingRow, TrajectoryRow
@@ -53,6 +65,13 @@ class LoopFault:
     at_tick: int
     periods: float = 3.0
     count: int = 1
+
+
+class Computed(NamedTuple):
+    """A cycle computed, its frames not sent yet: its result, its wake-up, when its compute ended."""
+    result: CycleResult
+    wake: Wake
+    compute_done_ns: int
 
 
 @dataclass
@@ -105,6 +124,7 @@ class ControlLoop:
         self.smoother = self.cycle.smoother
         self.watchdog = self.cycle.watchdog
         self.quick_stop_hold_ticks = quick_stop_hold_ticks(cfg)
+        self.send_policy = cfg.loop.send_policy
         self.last_q = tuple(start_q)       # the setpoint the drives hold
         self.result = RunResult()
         self.last_result: CycleResult | None = None    # the cycle's result of the last tick
@@ -117,6 +137,7 @@ class ControlLoop:
         self._stalls = list(self.loop_faults)
         self._stall_left = 0
         self._stall_ns = 0
+        self._cycles_recorded = 0
 
     # ------------------------------------------------------------------ the loop
     def run(self) -> RunResult:
@@ -126,26 +147,49 @@ class ControlLoop:
         # the loop waits for it after waking, and the in-process simulator while the loop overruns.
         switch_interval_s = sys.getswitchinterval()
         sys.setswitchinterval(min(switch_interval_s, 0.5 * self.cfg.timing.setpoint_period_s))
+        at_deadline = self.send_policy is SendPolicy.DEADLINE
+        waiting: Computed | None = None      # the cycle whose frames go out at the next wake-up
         k = 0
         try:
             while True:
                 wake = self.scheduler.wait()
+                if at_deadline:
+                    if waiting is None:
+                        self._send_start(k)
+                    elif self._deliver(waiting, k, wake):
+                        break
                 self.tick = k
                 result = self.cycle.step(self._cycle_input(k, wake), self.probe)
                 self.last_result = result
-                frames_before = self.drives.counters["frames_sent"]
-                compute_done_ns = self.clock.now_ns()
-                sent = self._send(k, result)
-                self._record(result, wake, compute_done_ns, sent, frames_before)
-                if self._run_ends(k, result):
+                computed = Computed(result, wake, self.clock.now_ns())
+                if at_deadline:
+                    waiting = computed
+                elif self._deliver(computed, k, wake):
                     break
                 self._inject_stall(k)
                 self.scheduler.end_cycle()
                 k += 1
         finally:
             sys.setswitchinterval(switch_interval_s)
-            self._finish(k)
+            self._finish()
         return self.result
+
+    def _deliver(self, computed: Computed, sync_tick: int, send_wake: Wake) -> bool:
+        """Steps 4 and 5 of a computed cycle, at wake-up ``sync_tick``: its frames, its rows,
+        the end-of-run rules.  True when the run ends."""
+        frames_before = self.drives.counters["frames_sent"]
+        sent = self._send(computed.result, sync_tick)
+        self._record(computed, send_wake, sent, frames_before)
+        return self._run_ends(computed.result.tick, computed.result)
+
+    def _send_start(self, sync_tick: int) -> None:
+        """Wake-up 0 under the deadline policy: the start setpoint the drives already hold,
+        with its SYNC, on the deadline (no cycle has computed one yet)."""
+        try:
+            self.drives.write(sync_tick, self.last_q, None)
+        except SetpointRefused as exc:     # nothing was sent: the cycle quick-stops
+            self.cycle.refused(sync_tick, str(exc))
+        self.result.drive_setpoints_sent = self.drives.counters["setpoints_sent"]
 
     def _cycle_input(self, k: int, wake: Wake) -> CycleInput:
         """Stage 1 and the shell's inputs to the cycle: the sample (every u ticks), the stop
@@ -162,18 +206,22 @@ class ControlLoop:
             reason = f"recorder failed: {self.recorder.error}"
         drive_events = self.drives.poll_events(k)
         feedback = self.drives.feedback()
+        if self.send_policy is SendPolicy.DEADLINE:
+            feedback = _aged_one_cycle(feedback)
         if self.probe is not None:
             self.probe("poll")
         s = self._sample
         return CycleInput(k, s.deflection if sampled else None, s.fault, s.stale, drive_events,
                           self.scheduler.overruns_in_a_row, reason, feedback)
 
-    def _send(self, k: int, result: CycleResult) -> bool:
-        """Stage 7: the setpoint then SYNC, or the quick stop.  True when a new setpoint went
-        out; a held or refused setpoint leaves the drives on the last one sent."""
+    def _send(self, result: CycleResult, sync_tick: int) -> bool:
+        """Stage 7: the cycle's setpoint then SYNC, or the quick stop, as the SYNC of wake-up
+        ``sync_tick``.  True when a new setpoint went out; a held or refused setpoint leaves
+        the drives on the last one sent."""
+        k = result.tick
         sent = False
         if result.state is WatchdogState.QUICK_STOP and self._quick_stop_until is None:
-            # The quick stop itself carries this cycle's RPDOs and SYNC.
+            # The quick stop itself carries this cycle's RPDOs and SYNC; the hold counts from it.
             self.drives.quick_stop()
             self._quick_stop_until = k + self.quick_stop_hold_ticks
             self.result.stop_tick = k
@@ -181,7 +229,7 @@ class ControlLoop:
             sp = result.setpoint
             q, dq = (sp.q, sp.dq) if sp is not None else (self.last_q, None)
             try:
-                self.drives.write(k, q, dq)
+                self.drives.write(sync_tick, q, dq)
                 self.last_q = q
                 sent = sp is not None
             except SetpointRefused as exc:     # nothing was sent this tick
@@ -194,12 +242,14 @@ class ControlLoop:
             self.probe("encode")
         return sent
 
-    def _record(self, result: CycleResult, wake: Wake, compute_done_ns: int, sent: bool,
-                frames_before: int) -> None:
-        """Stage 8: the cycle's rows, queued and flushed in one non-blocking write."""
+    def _record(self, computed: Computed, send_wake: Wake, sent: bool, frames_before: int) -> None:
+        """Stage 8: the cycle's rows, queued and flushed in one non-blocking write, once its
+        frames went out (at ``send_wake``)."""
         sent_ns = self.clock.now_ns()
         t_s = self.cfg.timing.setpoint_period_s
+        result, wake = computed.result, computed.wake
         k = result.tick
+        self._cycles_recorded += 1
         # The watchdog's state after the send: a refused setpoint quick-stops in this cycle.
         state = self.watchdog.state
         self.state_name = state.name
@@ -220,11 +270,11 @@ class ControlLoop:
         sampled = result.sampled
         change, age = s.change_time_s, s.age_s
         rec(TIMING_STREAM, tuple(TimingRow(
-            k, wake.deadline_ns, wake.wake_ns, compute_done_ns, sent_ns,
+            k, wake.deadline_ns, wake.wake_ns, computed.compute_done_ns, sent_ns,
             self.drives.counters["frames_sent"] - frames_before, int(sampled),
             round(change * 1e9) if sampled and change is not None else -1,
             round(age * 1e9) if sampled and age is not None else -1,
-            s.reports_drained if sampled else 0)))
+            s.reports_drained if sampled else 0, send_wake.deadline_ns)))
         for ev in self.watchdog.take_events():
             rec(EVENTS_STREAM, tuple(EventRow.of(ev, t_s)))
             self.result.events.append(ev)
@@ -273,9 +323,9 @@ class ControlLoop:
                                  max(az, abs(out.az_mm_s2)))
         r.final_tip_mm = (out.x_mm, out.y_mm, out.z_mm)
 
-    def _finish(self, k: int) -> None:
+    def _finish(self) -> None:
         r = self.result
-        r.cycles = k + 1
+        r.cycles = self._cycles_recorded
         r.overruns = self.scheduler.overruns
         r.skipped_deadlines = self.scheduler.skipped_deadlines
         r.stop_reason = self.watchdog.stop_reason or "loop ended"
@@ -285,3 +335,12 @@ class ControlLoop:
             self.drives.disable()
         except Exception as exc:  # the run must still end and flush its files
             print(f"athena-hil: disabling the drives failed: {exc}", file=sys.stderr)
+
+
+def _aged_one_cycle(feedback: Sequence[AxisFeedback]) -> tuple[AxisFeedback, ...]:
+    """The drives' feedback with its age counted in cycles of setpoints, under the deadline
+    policy: the SYNC of wake-up k carries the setpoint of cycle k - 1, so feedback that
+    answered it is one cycle older than its SYNC.  The cycle compares it with that setpoint
+    (drives.demand_latency_syncs before it)."""
+    return tuple(AxisFeedback(fb.axis, fb.node_id, fb.position, fb.velocity, fb.statusword, fb.fault,
+                              fb.operation_enabled, fb.age_ticks + 1) for fb in feedback)

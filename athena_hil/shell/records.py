@@ -113,17 +113,21 @@ _NO_FEEDBACK = (_NAN, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, -1)
 
 
 class TimingRow(NamedTuple):
-    """One cycle of ``timing.csv``: CLOCK_MONOTONIC nanoseconds, -1 where not applicable."""
+    """One cycle of ``timing.csv``: CLOCK_MONOTONIC nanoseconds, -1 where not applicable.
+    ``sent_ns`` and ``frames_sent`` are those of the cycle's setpoint (or quick stop):
+    written at the wake-up of ``sync_deadline_ns``, the cycle's own deadline under
+    ``loop.send_policy: after_compute``, the next wake-up's under ``deadline``."""
     tick: int
     deadline_ns: int
     wake_ns: int
     compute_done_ns: int
-    sent_ns: int
+    sent_ns: int               # the cycle's RPDOs and SYNC written
     frames_sent: int
     input_sampled: int
     input_change_ns: int       # when the sampled input last changed (-1: not sampled, unknown)
     input_age_ns: int          # age of the sampled input at the sample (-1: not sampled, unknown)
     reports_drained: int       # HID reports read for this sample (0 when not sampled)
+    sync_deadline_ns: int      # the deadline of the wake-up whose SYNC carried the cycle's setpoint
 
 
 class EventRow(NamedTuple):
