@@ -858,7 +858,7 @@ class CiA402Drives(_BringUp, _Stops, Drives):
         except BusOpenError as exc:
             raise DriveError(str(exc)) from None
         if bus_log is not None:
-            from .buslog import BusLog, LoggingBus
+            from .buslog import BusLog, LoggingBus, log_channel
 
             bus = LoggingBus(bus, BusLog(bus_log, log_channel(cfg.bus.channel)))
         try:
