@@ -22,6 +22,7 @@ power-on.  :func:`is_homed` selects homing mode, reads the statusword and select
 
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import dataclass
 from typing import Callable, Sequence
@@ -58,7 +59,9 @@ from .units import INT32_MAX, INT32_MIN, AxisScale
 
 POLL_PERIOD_S = 0.02            # statusword reads while a homing runs
 HALT_TIMEOUT_S = 5.0            # a halted drive reports rest (bit 10) within this
-_DISABLED = (PowerState.SWITCH_ON_DISABLED, PowerState.NOT_READY_TO_SWITCH_ON)
+#: A homing ends in one of these (a fault ends it in the drive's own fault reaction).
+_LEFT = (PowerState.SWITCH_ON_DISABLED, PowerState.NOT_READY_TO_SWITCH_ON, PowerState.FAULT,
+         PowerState.FAULT_REACTION_ACTIVE)
 
 
 class HomingFailed(Exception):
@@ -139,20 +142,34 @@ def home_axis(port: SdoPort, scale: AxisScale, homing, *, state_timeout_s: float
     counts = HomingCounts.of(homing, scale)
     started = clock()
     label = f"{scale.axis} (node {scale.node_id})"
+    failures = (HomingFailed, SdoRefused, SdoNoAnswer)
     try:
-        try:
-            detail = _run(port, counts, homing, state_timeout_s, stop_requested, clock, label)
-            homed = True
-        finally:
+        detail, homed = _run(port, counts, homing, state_timeout_s, stop_requested, clock, label), True
+    except failures as exc:
+        detail, homed = _describe(exc, label), False
+    except BaseException:
+        with contextlib.suppress(*failures):
             _leave(port, label, clock)
-    except (HomingFailed, SdoRefused, SdoNoAnswer) as exc:
-        detail, homed = str(exc), False
+        raise
+    try:
+        _leave(port, label, clock)
+    except failures as exc:
+        left = _describe(exc, label)
+        detail, homed = (f"{detail}; {left}" if not homed else left), False
     try:
         position = scale.from_counts(port.read(OD_POSITION_ACTUAL, 0))
     except (SdoRefused, SdoNoAnswer):
         position = None
     return HomingResult(scale.axis, scale.node_id, counts.method, homed, clock() - started,
                         position, detail)
+
+
+def _describe(exc: Exception, label: str) -> str:
+    if isinstance(exc, SdoRefused):
+        return f"{label}: the drive refused 0x{exc.index:04X}:{exc.subindex:02X}: {exc}"
+    if isinstance(exc, SdoNoAnswer):
+        return f"{label}: {exc}"
+    return str(exc)
 
 
 def _run(port: SdoPort, counts: HomingCounts, homing, state_timeout_s: float,
@@ -218,7 +235,7 @@ def _leave(port: SdoPort, label: str, clock: Callable[[], float]) -> None:
             time.sleep(POLL_PERIOD_S)
     port.write(OD_CONTROLWORD, 0, CW_DISABLE_VOLTAGE)
     sw = port.read(OD_STATUSWORD, 0)
-    if power_state(sw) not in _DISABLED and power_state(sw) is not PowerState.FAULT:
+    if power_state(sw) not in _LEFT:
         raise HomingFailed(f"{label}: still {describe_statusword(sw)} after disable voltage")
     _select_mode(port, MODE_CSP, label)
 

@@ -50,10 +50,12 @@ class HeartbeatWatch:
 
 class SdoSession:
     """The configured nodes of ``cfg`` over SDO on ``bus`` (see the module docstring); a
-    context manager.  ``node_ids`` adds nodes beyond the configured ones (``probe --scan``),
-    read with the shipped EDS."""
+    context manager.  ``extra_node_ids`` adds nodes beyond the configured ones (``probe
+    --scan``), read with the shipped EDS, one SDO attempt of ``extra_timeout_s`` each (default
+    ``drives.sdo_timeout_s`` with its retries)."""
 
-    def __init__(self, cfg, bus: can.BusABC, *, extra_node_ids: Sequence[int] = ()):
+    def __init__(self, cfg, bus: can.BusABC, *, extra_node_ids: Sequence[int] = (),
+                 extra_timeout_s: float | None = None):
         self.cfg = cfg
         self.bus = bus
         d = cfg.drives
@@ -67,17 +69,18 @@ class SdoSession:
             self._add(axis.node_id, axis_eds(axis))
         for node_id in extra_node_ids:
             if node_id not in self.nodes:
-                self._add(node_id, EDS_PATH)
+                self._add(node_id, EDS_PATH, extra_timeout_s)
         self._notifier: can.Notifier | None = None
 
-    def _add(self, node_id: int, eds: Path) -> None:
+    def _add(self, node_id: int, eds: Path, timeout_s: float | None = None) -> None:
         d = self.cfg.drives
         node = canopen.RemoteNode(node_id, canopen.import_od(str(eds), node_id))
         self.network.add_node(node)
         watch = HeartbeatWatch()
         node.nmt.add_heartbeat_callback(watch.beat)
         self.nodes[node_id] = node
-        self.sdo[node_id] = NodeSdo(node, d.sdo_timeout_s, d.sdo_retries, self.counters)
+        self.sdo[node_id] = (NodeSdo(node, d.sdo_timeout_s, d.sdo_retries, self.counters)
+                             if timeout_s is None else NodeSdo(node, timeout_s, 0, self.counters))
         self.heartbeats[node_id] = watch
 
     def __enter__(self) -> "SdoSession":
