@@ -24,6 +24,7 @@ import textwrap
 import threading
 
 from athena_hil import config as config_mod
+from athena_hil.cli import bringup
 from athena_hil.cli.busargs import add_bus_arguments, apply_bus_arguments
 from athena_hil.config import ConfigError
 from athena_hil.shell.outcome import (
@@ -477,7 +478,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 _SUBCOMMANDS = [_add_check_config, _add_ik, _add_fk, _add_run, _add_sim_drives, _add_stats,
-                _add_plot]
+                _add_plot, bringup.register]
 
 
 class _PipeGuard(io.TextIOBase):
