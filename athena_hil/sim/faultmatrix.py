@@ -58,8 +58,13 @@ from athena_hil.shell import outcome as outcome_mod
 from athena_hil.shell.loop import quick_stop_hold_ticks
 from athena_hil.shell.recorder import RecorderError, read_csv_rows
 from athena_hil.sim import matrix_bus
-from athena_hil.sim.matrix_checks import (EndExpectation, MeasuredStop, check_quick_stop_accel, check_run_end,
-                                          measure_quick_stop)
+from athena_hil.sim.matrix_checks import (
+    EndExpectation,
+    MeasuredStop,
+    check_quick_stop_accel,
+    check_run_end,
+    measure_quick_stop,
+)
 
 XYZ = ("x", "y", "z")
 Q_COLUMNS = ("q1_mm", "q2_mm", "q3_rad", "q4_rad")
@@ -106,7 +111,9 @@ class MatrixRow:
     end_offset_mm: float | None = None      # largest final measured tip to commanded stop point
     max_deviation_mm: float | None = None   # largest measured-to-commanded tip distance (trajectory.csv)
     max_abs_accel_vector_mm_s2: float | None = None   # |a| as a vector (same source as max_abs_accel)
+    measured_accel_mm_s2: tuple[float, float] | None = None   # the measured tip, whole run: max |a_i|, max |a|
     disable: str = ""                       # how the drives ended, from the bus
+    known_defect: str = ""                  # the product defect the row shows, if any
 
     def as_json(self) -> dict:
         return {"fault": self.fault, "kind": self.kind, "expected": self.expected,
@@ -121,7 +128,9 @@ class MatrixRow:
                 "margin_mm": _round(self.margin_mm), "end_offset_mm": _round(self.end_offset_mm),
                 "max_deviation_mm": _round(self.max_deviation_mm),
                 "max_abs_accel_vector_mm_s2": _round(self.max_abs_accel_vector_mm_s2),
-                "disable": self.disable,
+                "disable": self.disable, "known_defect": self.known_defect or None,
+                "measured_accel_mm_s2": (None if self.measured_accel_mm_s2 is None
+                                         else [_round(a) for a in self.measured_accel_mm_s2]),
                 "runtime_s": round(self.runtime_s, 3)}
 
 
@@ -143,6 +152,7 @@ class Case:
     # How far (mm) the drives' final measured tip may be from the commanded stop point;
     # None: watchdog.tip_deviation_mm (the drives follow the setpoints to the end).
     end_bound: Callable[["Context"], float] | None = None
+    known_defect: str = ""      # a product defect this row shows (it fails until the product is fixed)
 
 
 # --------------------------------------------------------------------------- one run's record
@@ -417,9 +427,10 @@ def _judge_measured_stop(ctx: Context, run: RunRecord, row: MatrixRow, m: Measur
                      f"before the hold of {quick_stop_hold_ticks(ctx.cfg)} ticks")
     row.standstill_s = qs_s - fault_s + m.after_quick_stop_s
     bounds = m.tip_accel_bounds
-    acc = ("-" if m.tip_accel_mm_s2 is None or bounds is None else
-           f"tip |a_i| {m.tip_accel_mm_s2:.0f} <= {max(bounds[0]):.0f}, |a| {m.tip_accel_vector_mm_s2:.0f} "
-           f"<= {bounds[1]:.0f} mm/s2")
+    acc = ("-" if m.tip_accel_axes_mm_s2 is None or bounds is None else
+           "tip |a_xyz| " + "/".join(f"{a:.0f}" for a in m.tip_accel_axes_mm_s2) + " <= "
+           + "/".join(f"{b:.0f}" for b in bounds[0])
+           + f", |a| {m.tip_accel_vector_mm_s2:.0f} <= {bounds[1]:.0f} mm/s2")
     row.observed = (f"{detected}; quick stop at {qs_s:.2f} s, targets held on the bus; drives at rest "
                     f"{m.after_quick_stop_s:.2f} s later (TPDO1); max decel q1 {m.joint_decel[0]:.0f}, "
                     f"q2 {m.joint_decel[1]:.0f} mm/s2, q3 {m.joint_decel[2]:.2f} rad/s2; {acc}")
@@ -1290,7 +1301,7 @@ def all_cases(ctx: Context) -> list[Case]:
 # --------------------------------------------------------------------------- running
 def run_case(ctx: Context, case: Case, workdir: Path) -> MatrixRow:
     """Run one case in its own directory; an exception is a failed row, not a crash."""
-    row = MatrixRow(case.fault, case.kind, case.expected, case.outcome)
+    row = MatrixRow(case.fault, case.kind, case.expected, case.outcome, known_defect=case.known_defect)
     workdir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     ctx.runs.clear()
@@ -1328,6 +1339,10 @@ def check_every_run(ctx: Context, case: Case, row: MatrixRow) -> None:
             row.max_abs_accel_mm_s2 = end.accel_axis_mm_s2
         row.max_abs_accel_vector_mm_s2 = _most(row.max_abs_accel_vector_mm_s2, end.accel_vector_mm_s2)
         row.disable = row.disable or end.disable
+        if end.measured_accel_axis_mm_s2 is not None:
+            old = row.measured_accel_mm_s2 or (0.0, 0.0)
+            row.measured_accel_mm_s2 = (max(old[0], end.measured_accel_axis_mm_s2),
+                                        max(old[1], end.measured_accel_vector_mm_s2))
 
 
 def _least(a: float | None, b: float | None) -> float | None:
@@ -1363,25 +1378,37 @@ def _slug(text: str) -> str:
 
 # --------------------------------------------------------------------------- output
 COLUMNS = ("fault", "expected reaction", "observed reaction", "time to standstill",
-           "max \\|a\\| mm/s2", "records lost", "exit (outcome)", "passed")
+           "max \\|a\\| mm/s2 (axis / vector)", "measured tip: least distance to the workspace mm",
+           "measured end to commanded stop mm", "drives at the end (bus)", "records lost", "exit (outcome)",
+           "passed")
+
+
+def _fmt_mm(x: float | None) -> str:
+    return "-" if x is None else f"{x:.3f}"
 
 
 def format_table(rows: Sequence[MatrixRow]) -> str:
     """A plain-text (Markdown) table of the rows, then the failures of failed rows."""
     def cells(r: MatrixRow) -> list[str]:
         acc = "-" if r.max_abs_accel_mm_s2 is None else f"{r.max_abs_accel_mm_s2:.1f}"
+        if r.max_abs_accel_vector_mm_s2 is not None:
+            acc += f" / {r.max_abs_accel_vector_mm_s2:.1f}"
         exit_text = "-" if r.exit_code is None else f"{r.exit_code} ({r.outcome or 'no summary'})"
-        return [r.fault, r.expected, r.observed, _fmt_s(r.standstill_s), acc, str(r.records_lost),
-                exit_text, "yes" if r.passed else "NO"]
+        return [r.fault, r.expected, r.observed, _fmt_s(r.standstill_s), acc, _fmt_mm(r.margin_mm),
+                _fmt_mm(r.end_offset_mm), r.disable or "-", str(r.records_lost), exit_text,
+                "yes" if r.passed else "NO"]
     lines = ["| # | " + " | ".join(COLUMNS) + " |", "|---" * (len(COLUMNS) + 1) + "|"]
     for i, r in enumerate(rows, 1):
         lines.append(f"| {i} | " + " | ".join(c.replace("|", "\\|") for c in cells(r)) + " |")
     failed = [(i, r) for i, r in enumerate(rows, 1) if not r.passed]
     for i, r in failed:
-        lines.append(f"row {i} ({r.fault}) FAILED: " + "; ".join(r.failures))
+        defect = f" [known product defect: {r.known_defect}]" if r.known_defect else ""
+        lines.append(f"row {i} ({r.fault}) FAILED{defect}: " + "; ".join(r.failures))
     kinds = {r.kind for r in rows}
+    known = sum(bool(r.known_defect) for _, r in failed)
     lines.append(f"{len(rows)} rows, {len(kinds)} fault kinds, {len(rows) - len(failed)} passed, "
-                 f"{len(failed)} failed; records lost: {sum(r.records_lost for r in rows)}")
+                 f"{len(failed)} failed ({known} of them known product defects); "
+                 f"records lost: {sum(r.records_lost for r in rows)}")
     return "\n".join(lines)
 
 

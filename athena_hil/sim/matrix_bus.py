@@ -21,8 +21,14 @@ from pathlib import Path
 
 import can
 
-from athena_hil.drivers.states import (CW_BIT_ENABLE_OPERATION, CW_BIT_ENABLE_VOLTAGE, CW_BIT_QUICK_STOP,
-                                       CW_BIT_SWITCH_ON, CW_QUICK_STOP, PowerState, power_state)
+from athena_hil.drivers.states import (
+    CW_BIT_ENABLE_VOLTAGE,
+    CW_BIT_QUICK_STOP,
+    CW_BIT_SWITCH_ON,
+    CW_QUICK_STOP,
+    PowerState,
+    power_state,
+)
 
 COB_NMT = 0x000
 COB_SYNC = 0x080
@@ -54,7 +60,7 @@ def is_enable_controlword(cw: int) -> bool:
 class Command:
     """A controlword to one node: by RPDO1 (with its target) or by SDO (target None)."""
     index: int                  # position of the frame in can.log
-    sync: int                   # SYNCs before it in can.log
+    sync: int                   # SYNCs before it in can.log = the index of the SYNC it acts at
     controlword: int
     target_counts: int | None
 
@@ -181,7 +187,7 @@ def disable_reports(bus: BusLog) -> list[NodeDisable]:
 class HeldTargets:
     """The RPDO1 targets of one node from its quick stop on."""
     node_id: int
-    quick_stop_sync: int | None      # the SYNC after the node's first quick-stop RPDO1; None: no quick stop
+    quick_stop_sync: int | None      # index of the SYNC after the node's first quick-stop RPDO1; None: none
     before_counts: int | None        # the target of the node's last RPDO1 before its quick stop
     changed: tuple[tuple[int, int], ...]   # (SYNC, target) of every RPDO1 after it that differs
 
@@ -200,7 +206,7 @@ def targets_after_quick_stop(bus: BusLog, from_index: int = 0) -> list[HeldTarge
             continue
         before = rpdo[k - 1].target_counts if k > 0 else rpdo[k].target_counts
         changed = tuple((c.sync, c.target_counts) for c in rpdo[k:] if c.target_counts != before)
-        out.append(HeldTargets(n, rpdo[k].sync + 1, before, changed))
+        out.append(HeldTargets(n, rpdo[k].sync, before, changed))
     return out
 
 

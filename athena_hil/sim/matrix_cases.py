@@ -39,6 +39,23 @@ SLIDE_CENTRE_MM = (198.0, 146.0)
 SLIDE_KINDS = ("rpdo_drop", "following_error")
 SLIDE_NODES = (1, 2, 3)
 SIGNAL_POINTS = ("configured", "enabled")
+# Rows that show a defect of the product; they fail until it is fixed.
+_MISBLAMED = ("the measured-tip supervision names q{blamed} (node {blamed}) as the drive that does not follow "
+              "while q{node} stopped, and stops the others on the path of the wrong joint: the drives end "
+              "{end} mm from the commanded stop point (bound 0.15 mm)")
+_JUMP = ("the compensating stop (the others back onto the path where q1 stands) steps q2's setpoint "
+         "{step} mm in one cycle against its motion (max_velocity x t_s, no acceleration limit): the healthy "
+         "q2 and q3 brake at their motors' limits (q2 2000 mm/s2, q3 45 rad/s2; max_acceleration 500, 10) "
+         "and the measured tip's |a| reaches {a} mm/s2")
+KNOWN_DEFECTS = {
+    ("rpdo_drop", 3, (-0.866, -0.5)): _MISBLAMED.format(blamed=2, node=3, end=0.31),
+    ("following_error", 2, (-0.866, -0.5)): _MISBLAMED.format(blamed=3, node=2, end=0.41),
+    ("following_error", 3, (-0.866, -0.5)): _MISBLAMED.format(blamed=2, node=3, end=0.46),
+    ("rpdo_drop", 1, (0.866, 0.5)): _JUMP.format(step=0.5, a="15,500"),
+    ("following_error", 1, (0.866, 0.5)): _JUMP.format(step=0.5, a="16,300"),
+    ("rpdo_drop", 1, (-0.866, -0.5)): _JUMP.format(step=0.5, a="19,100"),
+    ("following_error", 1, (-0.866, -0.5)): _JUMP.format(step=0.5, a="19,100"),
+}
 
 
 def slide_directions() -> list[tuple[float, float]]:
@@ -93,7 +110,9 @@ def slide_case(kind: str, node: int, direction: tuple[float, float]) -> fm.Case:
     return fm.Case(f"{spec} sliding ({direction[0]:g}, {direction[1]:g}) along box.z_min from "
                    f"{[round(c, 1) for c in start]}", kind if kind == "following_error" else "rpdo_lost",
                    "measured tip never outside the workspace (distance >= 0 mm); drive_not_following on "
-                   "that node; the others stop on the path; quick stop; fault exit", run)
+                   "that node; the others stop on the path; quick stop; fault exit", run,
+                   fast=(kind, node, direction) == ("rpdo_drop", 3, (0.0, 1.0)),
+                   known_defect=KNOWN_DEFECTS.get((kind, node, direction), ""))
 
 
 def slide_cases() -> list[fm.Case]:
@@ -128,7 +147,8 @@ def startup_signal_case(sig: str, point: str) -> fm.Case:
     return fm.Case(f"{sig} in the start-up window ({what}; real time, child process)",
                    f"{sig.lower()}_startup",
                    "start interrupted: exit 130; every enabled drive disabled and confirmed on the bus, "
-                   "no enable left", run, outcome=fm.INTERRUPTED, end=end, measured_end=False)
+                   "no enable left", run, outcome=fm.INTERRUPTED, end=end, measured_end=False,
+                   fast=(sig, point) == ("SIGTERM", "enabled"))
 
 
 def startup_signal_cases() -> list[fm.Case]:

@@ -63,6 +63,8 @@ class RunEnd:
     max_deviation_mm: float | None = None    # largest trajectory.csv tip_deviation_mm
     accel_axis_mm_s2: float | None = None    # commanded, per axis
     accel_vector_mm_s2: float | None = None  # commanded, |a|
+    measured_accel_axis_mm_s2: float | None = None    # the measured tip, max |a_i|
+    measured_accel_vector_mm_s2: float | None = None  # the measured tip, max |a|
     disable: str = ""
 
 
@@ -224,6 +226,7 @@ def check_run_end(ctx, rec, expect: EndExpectation, fails: list[str], *, measure
         at = samples[margins.index(min(margins))]
         fails.append(f"the measured tip left the workspace: {-end.margin_mm:.4g} mm beyond {end.margin_name} "
                      f"at SYNC {at.sync} ({[round(c, 3) for c in at.tip_mm]})")
+    _check_measured_accel(ctx, samples, end, fails)
     jm = min(joint_margin(ctx.cfg, s.q) for s in samples)
     end.joint_margin = jm[0]
     if jm[0] < 0:
@@ -240,17 +243,40 @@ def check_run_end(ctx, rec, expect: EndExpectation, fails: list[str], *, measure
     return end
 
 
+def _check_measured_accel(ctx, samples: list[TipSample], end: RunEnd, fails: list[str]) -> None:
+    """The measured tip's acceleration over the whole run, per axis and as a vector, against
+    what the joints' max_acceleration (0x6085, the drives' fastest ramp) can give at the tip."""
+    acc = tip_accelerations(samples, ctx.t_s, 0)
+    if not acc:
+        return
+    per_axis = np.max(np.abs(np.asarray(acc)), axis=0)
+    end.measured_accel_axis_mm_s2 = float(per_axis.max())
+    end.measured_accel_vector_mm_s2 = max(float(np.linalg.norm(a)) for a in acc)
+    bound_axis, bound_vector = quick_stop_accel_bounds(ctx, [s.tip_mm for s in samples[::5]] + [samples[-1].tip_mm])
+    for name, a, b in zip("xyz", per_axis, bound_axis, strict=True):
+        if a > b:
+            fails.append(f"measured tip |a_{name}| {a:.4g} mm/s2 > the joints' max_acceleration at the tip {b:.4g}")
+    if end.measured_accel_vector_mm_s2 > bound_vector:
+        fails.append(f"measured tip |a| {end.measured_accel_vector_mm_s2:.4g} mm/s2 > the joints' "
+                     f"max_acceleration at the tip as a vector {bound_vector:.4g}")
+
+
 # --------------------------------------------------------------------------- after a quick stop
 @dataclass
 class MeasuredStop:
     """The drives' own motion after the quick stop, from the TPDO1 positions in can.log."""
     after_quick_stop_s: float | None     # None: no feedback after the quick stop
     joint_decel: list[float]             # max |d2q/dt2| per joint (axis units/s^2)
-    tip_accel_mm_s2: float | None        # max |a_i| over the axes of the measured tip
+    tip_accel_axes_mm_s2: tuple[float, float, float] | None   # max |a_x|, |a_y|, |a_z| of the measured tip
     tip_accel_vector_mm_s2: float | None  # max |a| of the measured tip
     tip_accel_bounds: tuple[tuple[float, float, float], float] | None   # quick_stop_accel_bounds there
     held: list[matrix_bus.HeldTargets]   # per node: RPDO1 targets from its quick stop on
     silent_nodes: list[int]              # nodes with no TPDO1 after the quick stop
+
+    @property
+    def tip_accel_mm_s2(self) -> float | None:
+        """max |a_i| over the axes of the measured tip."""
+        return None if self.tip_accel_axes_mm_s2 is None else max(self.tip_accel_axes_mm_s2)
 
     @property
     def targets_held(self) -> bool:
@@ -305,7 +331,7 @@ def measure_quick_stop(ctx, log_path: Path, from_index: int = 0) -> MeasuredStop
         return MeasuredStop(None, decel, None, None, None, held, silent)
     tips = measured_tips(ctx, bus, s0 - 2)
     acc = tip_accelerations(tips, t_s, s0)
-    axis = max((float(np.max(np.abs(a))) for a in acc), default=None)
+    axis = tuple(float(c) for c in np.max(np.abs(np.asarray(acc)), axis=0)) if acc else None
     vector = max((float(np.linalg.norm(a)) for a in acc), default=None)
     bounds = quick_stop_accel_bounds(ctx, [t.tip_mm for t in tips]) if tips else None
     after_s = 0.0 if last_move is None else (last_move - s0 + 1) * t_s
@@ -316,11 +342,12 @@ def check_quick_stop_accel(ctx, m: MeasuredStop, rec, qs_row: int, fails: list[s
     """The measured tip while the drives brake on 0x6085, per axis and as a vector, against
     :func:`quick_stop_accel_bounds`; the commanded tip from the quick stop's row on against
     a_max per axis and sqrt(3) a_max as a vector."""
-    if m.tip_accel_mm_s2 is not None and m.tip_accel_bounds is not None:
+    if m.tip_accel_axes_mm_s2 is not None and m.tip_accel_bounds is not None:
         per_axis, vector = m.tip_accel_bounds
-        if m.tip_accel_mm_s2 > max(per_axis):
-            fails.append(f"measured tip |a_i| {m.tip_accel_mm_s2:.4g} mm/s2 after the quick stop > the "
-                         f"0x6085 ramps at the tip {max(per_axis):.4g}")
+        for name, a, bound in zip("xyz", m.tip_accel_axes_mm_s2, per_axis, strict=True):
+            if a > bound:
+                fails.append(f"measured tip |a_{name}| {a:.4g} mm/s2 after the quick stop > the 0x6085 "
+                             f"ramps at the tip {bound:.4g}")
         if m.tip_accel_vector_mm_s2 > vector:
             fails.append(f"measured tip |a| {m.tip_accel_vector_mm_s2:.4g} mm/s2 after the quick stop > the "
                          f"0x6085 ramps at the tip as a vector {vector:.4g}")
