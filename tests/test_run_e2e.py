@@ -363,4 +363,6 @@ def test_without_sim_drives_that_do_not_answer_are_named(tmp_path, capsys):
     assert main(["run", "--config", str(cfg), "--input", "scenario", "--out", str(out)]) == EXIT_REFUSED
     err = capsys.readouterr().err
     assert "node 1 (q1)" in err and "no SDO answer" in err and "Traceback" not in err
-    assert not out.exists()   # the start wrote nothing: no run directory is left
+    # The run directory keeps the bus log of the start: the SDO requests nobody answered.
+    assert summary(out)["outcome"] == "refused"
+    assert " 601#40" in (out / "can.log").read_text()
