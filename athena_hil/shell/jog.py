@@ -26,7 +26,6 @@ import json
 import math
 import signal
 import sys
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
@@ -35,6 +34,7 @@ from athena_hil import config as config_mod
 from athena_hil.config import AXIS_NAMES
 from athena_hil.core.kinematics import Kinematics
 from athena_hil.core.smoothing import AxisSmoother
+from athena_hil.shell.timebase import FixedRateScheduler, MonotonicClock
 
 JOG_SPEED_FRACTION = 0.1        # of limits.joints.max_velocity (and of max_acceleration)
 TIP_SPEED_MM_S = 2.0
@@ -146,13 +146,16 @@ def run_jog(drives, cfg, path: JogPath, stop_requested: Callable[[], bool]) -> J
     s_axis = AxisSmoother(0.0, accel_ticks, t_s)
     s_axis.set_target(path.speed, path.accel)
     period_ns = round(t_s * 1e9)
-    deadline = drives.hand_over(time.monotonic_ns() + period_ns)
+    clock = MonotonicClock()
+    # The run's scheduler: a late cycle skips the deadlines it missed, never a burst of SYNCs.
+    # No spin before a deadline (margin 0): a jog's SYNC may jitter by the sleep's
+    # resolution, and the CPU (and the GIL, for drives simulated in this process) stays free.
+    scheduler = FixedRateScheduler(clock, period_ns, 0, drives.hand_over(clock.now_ns() + period_ns))
     outcome = JogOutcome(False, "")
     stopping, rest_ticks, k = "", 0, 0
     while rest_ticks * t_s < SETTLE_S:
         k += 1
-        time.sleep(max(0.0, (deadline - time.monotonic_ns()) * 1e-9))
-        deadline += period_ns
+        scheduler.wait()
         if not stopping:
             stopping = _stop_reason(path, s_axis, k * t_s, t_s, stop_requested)
             if stopping:
@@ -170,7 +173,8 @@ def run_jog(drives, cfg, path: JogPath, stop_requested: Callable[[], bool]) -> J
             outcome.stopped = problem or "; ".join(e.detail for e in events)
             return outcome
         rest_ticks = rest_ticks + 1 if s_axis.at_rest else 0
-    outcome.completed = stopping in ("duration", "distance", "joint limit")
+        scheduler.end_cycle()
+    outcome.completed = stopping in ("duration", "distance", "joint limit", "Ctrl-C")
     outcome.stopped = stopping
     return outcome
 
@@ -239,11 +243,23 @@ def jog_main(args: argparse.Namespace, cfg) -> int:
             print(f"jog: {path.label} (Ctrl-C stops)", flush=True)
             outcome = run_jog(drives, cfg, path, stop)
             drives.disable()
+            summary["start_tip_mm"] = _tip_of(cfg, kin, q0)
+            summary["final_tip_mm"] = _tip_of(cfg, kin, outcome.samples[-1].q_meas) if outcome.samples else None
     except DriveError as exc:
         raise JogRefused(f"drive start-up failed: {exc}") from None
     finally:
         drives.close()
     return _finish(out, summary, outcome)
+
+
+def _tip_of(cfg, kin: Kinematics, q: Sequence[float]) -> list[float] | None:
+    """The tip (FK, mm) of measured joint positions, or None where it has none."""
+    from athena_hil.core.kinematics import FKError
+
+    try:
+        return [float(c) for c in kin.fk([float(c) for c in q[:3]], tip_guess_mm=cfg.initial_tip_mm)]
+    except FKError:
+        return None
 
 
 def _finish(out: Path, summary: dict, outcome: JogOutcome) -> int:
