@@ -372,9 +372,6 @@ def test_the_slide_starts_are_inside_the_workspace_on_the_floor():
             CTX.cfg.watchdog.limit_clearance_mm)
 
 
-@pytest.mark.xfail(strict=True, reason="after a quick stop, trajectory.csv's commanded tip (x/y/z, v, a) goes on "
-                   "with the smoother's controlled stop while the setpoints sent are held: 1.24 mm past the tip "
-                   "of the held setpoints at 10 mm/s")
 def test_the_commanded_tip_after_a_quick_stop_is_the_tip_of_the_held_setpoints(emcy_run):
     """From the quick stop on, the setpoints on the bus are held (checked above); the record's
     commanded tip must be their tip, at rest, not a motion nobody commands."""

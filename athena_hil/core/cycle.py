@@ -116,6 +116,8 @@ class Cycle:
         # object tick after tick, and its IKM is reused instead of computed again (one IK +
         # A + Adot saved per resting tick).
         self._last_ikm: _Ikm | None = None
+        # After a quick stop: the setpoint held and the output at rest on its tip.
+        self._held_ikm: tuple[HeldSetpoint, _Ikm] | None = None
 
     def step(self, inp: CycleInput, probe: StageProbe | None = None) -> CycleResult:
         """Run stages 2-6 for tick ``inp.tick``."""
@@ -145,6 +147,8 @@ class Cycle:
         if probe is not None:
             probe("kinematics")
         check = wd.check_joints(k, out, ikm.joint_state, ikm.error)
+        if check.state is WatchdogState.QUICK_STOP:
+            out, ikm = self._held(out, ikm)
         if probe is not None:
             probe("watchdog")
         setpoint = self._setpoint(k, out, ikm, check)
@@ -178,6 +182,25 @@ class Cycle:
             return
         self.watchdog.hold_setpoint(HeldSetpoint(-1, (ps.q1_mm, ps.q2_mm, ps.q3_rad, float(q4_rad)),
                                                  (x, y, z)))
+
+    def _held(self, out: SmootherOutput, ikm: _Ikm) -> tuple[SmootherOutput, _Ikm]:
+        """After a quick stop the drives hold the last setpoint sent (the quick stop sends
+        none): the commanded tip is its tip, at rest, not the smoother's own stop, which
+        nobody executes.  Without a setpoint held (a start out of reach), the smoother's."""
+        held = self.watchdog.measured.history.last
+        if held is None:
+            return out, ikm
+        known = self._held_ikm
+        if known is not None and known[0] is held:
+            return known[1].output, known[1]
+        x, y, z = held.tip_mm
+        rest = SmootherOutput(x, y, z, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, held.q[3], 0.0, 0.0)
+        try:
+            ikm = _Ikm(rest, self.kin.joint_state(x, y, z, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0), None)
+        except (UnreachableError, NonFiniteInputError) as exc:
+            ikm = _Ikm(rest, None, exc)
+        self._held_ikm = (held, ikm)
+        return rest, ikm
 
     def _ikm(self, out: SmootherOutput) -> _Ikm:
         last = self._last_ikm
