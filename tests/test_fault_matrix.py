@@ -25,7 +25,7 @@ import pytest
 
 from athena_hil.shell import outcome
 from athena_hil.sim import faultmatrix as fm
-from athena_hil.sim import matrix_bus, matrix_cases, matrix_checks
+from athena_hil.sim import matrix_bus, matrix_cases, matrix_checks, matrix_hazards
 
 CTX = fm.Context()
 CASES = fm.all_cases(CTX)
@@ -192,6 +192,8 @@ def test_full_matrix_passes():
                                                                         "sigterm_startup"))
     slides = [r for r in rows if " sliding " in r.fault]
     assert slides and all(r.margin_mm >= 0.0 for r in slides)
+    # the bounds docs/safety.md gives per hazard hold on every row
+    assert matrix_hazards.bound_failures(CTX, rows) == []
 
 
 @pytest.mark.fault_matrix
@@ -359,6 +361,21 @@ def test_every_expected_event_is_checked_not_only_the_first(emcy_run):
     fm.check_quick_stop(CTX, emcy_run, row, 1.0, ("drive_emcy", "drive_fault"), 2 * CTX.t_s, contains="node 2",
                         also=[("drive_heartbeat_lost", "node 1 ")])
     assert len(row.failures) == 1 and row.failures[0].startswith("no drive_heartbeat_lost event with 'node 1 '")
+
+
+def test_every_kind_has_a_hazard_and_its_bounds_are_derived_from_the_config(tmp_path):
+    assert {c.kind for c in CASES} <= {k for h in matrix_hazards.HAZARDS for k in h.kinds}
+    for h in matrix_hazards.HAZARDS:
+        assert h.detect_bound(CTX) >= h.end_bound(CTX) >= CTX.cfg.watchdog.tip_deviation_mm
+    # the bounds follow the config: a larger tip_deviation_mm moves each by as much
+    path = CTX.write_config(tmp_path / "robot.yaml", lambda d: d["watchdog"].update(tip_deviation_mm=0.25))
+    wide = fm.Context(path)
+    for h in matrix_hazards.HAZARDS:
+        assert h.end_bound(wide) == pytest.approx(h.end_bound(CTX) + 0.1)
+    row = fm.MatrixRow("emcy@1:3", "emcy", "-", end_offset_mm=2.0, margin_mm=-0.01)
+    assert matrix_hazards.bound_failures(CTX, [row]) == [
+        f"emcy@1:3: ended 2 mm from the commanded stop point > {matrix_hazards.HAZARDS[0].end_bound(CTX):.4g}",
+        "emcy@1:3: -0.01 mm from the workspace < 0"]
 
 
 def test_the_slide_starts_are_inside_the_workspace_on_the_floor():

@@ -1413,12 +1413,14 @@ def format_table(rows: Sequence[MatrixRow]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``tools/fault_matrix.py [--json] [--only TEXT ...] [--fast] [--list] [--keep]``."""
+    """``tools/fault_matrix.py [--json] [--hazards] [--only TEXT ...] [--fast] [--list] [--keep]``."""
     import argparse
 
     p = argparse.ArgumentParser(description="Run every fault kind in simulation and check the reaction "
                                             "(exit 1 if any row fails).")
     p.add_argument("--json", action="store_true", help="print the rows as a JSON list")
+    p.add_argument("--hazards", action="store_true",
+                   help="after the table, per hazard: its bounds in tip space and the worst the rows measured")
     p.add_argument("--only", action="append", default=[], metavar="TEXT",
                    help="only rows whose fault or kind contains TEXT (repeatable)")
     p.add_argument("--fast", action="store_true", help="only the representative subset the tests run")
@@ -1452,6 +1454,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(json.dumps([r.as_json() for r in rows], indent=2))
     else:
         print(format_table(rows))
+        if args.hazards:
+            from athena_hil.sim.matrix_hazards import hazard_table
+
+            print(hazard_table(ctx, rows))
         print(f"runtime: {elapsed:.1f} s" + (f"; run directories in {workdir}" if workdir else ""))
     return 0 if all(r.passed for r in rows) else 1
 
