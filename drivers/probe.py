@@ -113,8 +113,11 @@ def probe_node(port: SdoPort, node_id: int, *, axis: str | None = None, plan: No
     device_type = r.read(OD_DEVICE_TYPE, 0, "device type")
     answers = device_type is not None or not r.errors[-1].endswith("no answer")
     if not answers:
-        return NodeProbe(node_id, axis, False, _nmt_name(nmt_state), heartbeat_period_s,
-                         *([None] * 12), errors=("no SDO answer to a read of 0x1000",))
+        unread = dict.fromkeys(("heartbeat_producer_ms", "device_type", "vendor_id", "product_code",
+                                "revision", "serial", "statusword", "error_code", "error_register",
+                                "error_history", "supported_modes"))
+        return NodeProbe(node_id, axis, False, _nmt_name(nmt_state), heartbeat_period_s, **unread,
+                         errors=("no SDO answer to a read of 0x1000",))
     identity = [r.read(OD_IDENTITY, k, name) for k, name in
                 ((1, "vendor id"), (2, "product code"), (3, "revision"), (4, "serial number"))]
     count = r.read(OD_ERROR_HISTORY, 0, "number of errors")

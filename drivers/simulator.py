@@ -1000,6 +1000,7 @@ class SimulatedAxisDrive(_HomingMode, Cia301Slave):
         code, self._power_on_fault = self._power_on_fault, None
         self.state = PowerState.FAULT            # its reaction ended during INITIALISATION: at rest
         self.error_code = code
+        self.error_history.appendleft(code)
         self.send_emcy(code, error_register_of(code))
 
     def _actuate(self, objects: Sequence[tuple[int, int]], values: Sequence[int]) -> None:

@@ -26,13 +26,15 @@ def channel_name() -> str:
 
 @contextlib.contextmanager
 def sim_on_virtual(tmp_path: Path, *, initial_q: Sequence[float] | None = None, homed: bool | None = None,
-                   edit: Callable[[dict], None] | None = None, faults=()) -> Iterator[tuple[Path, DriveSimulator]]:
+                   edit: Callable[[dict], None] | None = None, faults=(),
+                   personalities=()) -> Iterator[tuple[Path, DriveSimulator]]:
     """(config path, the running simulator) on a fresh virtual channel; stopped on the way out."""
     channel = channel_name()
     config_path = write_hil_config(tmp_path / "robot.yaml", CanEndpoint("virtual", channel), edit)
     cfg = config_mod.load_config(config_path)
     bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
-    sim = DriveSimulator(cfg, bus, initial_q=initial_q, homed=homed, faults=faults)
+    sim = DriveSimulator(cfg, bus, initial_q=initial_q, homed=homed, faults=faults,
+                         personalities=personalities)
     sim.boot()
     sim.start()
     try:

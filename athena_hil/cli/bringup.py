@@ -136,6 +136,10 @@ def format_probe_table(probes) -> str:
             f"{_hex(p.error_code, 4):6}  {_hex(p.error_register, 2):6}  {history:6}  "
             f"{','.join(p.modes) or '-'}")
     for p in probes:
+        if not p.answers_sdo and p.nmt_state == "STOPPED":
+            lines.append(f"node {p.node_id}: STOPPED, where a node serves no SDO (a run's end leaves "
+                         "it there); `athena-hil home` or a run takes it to PRE-OPERATIONAL")
+            continue
         if not p.answers_sdo:
             lines.append(f"node {p.node_id}: no SDO answer (is it powered, on this bus, with this id?)")
             continue
