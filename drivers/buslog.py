@@ -7,7 +7,8 @@ as it passes) and :func:`log_channel` (the short, stable channel name of the log
 
 The loop's thread only copies a frame into a tuple and appends it to a deque (what the
 master pays per frame is in docs/performance.md); formatting and writing happen in the
-writer thread, every :data:`FLUSH_PERIOD_S`.  A failed write (a full disk) loses the
+writer thread, every :data:`FLUSH_PERIOD_S`, in batches of :data:`DRAIN_BATCH` frames
+between which it lets the GIL go.  A failed write (a full disk) loses the
 log, never the bus: it is counted in ``frames_lost`` and reported by the run.
 It imports only python-can.
 """
@@ -21,8 +22,10 @@ from pathlib import Path
 
 import can
 
-#: The writer thread drains the recorded frames this often.
+#: The writer thread drains the recorded frames this often,
 FLUSH_PERIOD_S = 0.05
+#: this many frames at a time.
+DRAIN_BATCH = 32
 #: The channel name of a simulated run's log.
 SIM_CHANNEL = "sim0"
 #: Linux network interface names are at most 15 characters (IFNAMSIZ - 1); canplayer needs one.
@@ -66,12 +69,15 @@ class BusLog:
         self._drain()
 
     def _drain(self) -> None:
-        lines = []
         pending = self._pending
         while pending:
-            lines.append(self._line(*pending.popleft()))
-        if not lines:
-            return
+            lines = [self._line(*pending.popleft()) for _ in range(min(len(pending), DRAIN_BATCH))]
+            self._write(lines)
+            # Hand the GIL back between batches: the loop's thread, waking for its deadline,
+            # waits at most one batch (~60 us), not the interpreter's 5 ms switch interval.
+            time.sleep(0)
+
+    def _write(self, lines: list[str]) -> None:
         if self.error is not None:
             self.frames_lost += len(lines)
             return
