@@ -97,7 +97,8 @@ def test_a_drive_powers_on_not_homed_and_a_reset_node_forgets_the_homing(tmp_pat
 
 def test_the_statusword_in_homing_mode_follows_the_standard_table(tmp_path):
     """In progress 0/0/0, attained at rest 1/1/0 (bits 10/12/13); bit 12 in CSP is "follows"."""
-    with sim_on_virtual(tmp_path, initial_q=(50.0, -200.0, 0.9, 0.0), homed=False) as (path, sim):
+    with sim_on_virtual(tmp_path, initial_q=(50.0, -200.0, 0.9, 0.0), homed=False,
+                        edit=_switch_at_2_mm) as (path, sim):
         drive = sim.drives[0]
         seen = []
         result, _ = _home(path, 0, HomingConfig(21, 2.0, **FAST),
@@ -111,8 +112,13 @@ def test_the_statusword_in_homing_mode_follows_the_standard_table(tmp_path):
         assert drive.statusword() & 0x3400 == SW_TARGET_REACHED | SW_HOMING_ATTAINED
 
 
+def _switch_at_2_mm(data):
+    data["simulator"]["home_switch"] = [2.0, -145.0, 0.0, 0.0]
+
+
 def test_a_timeout_halts_and_disables_the_drive_not_homed(tmp_path):
-    with sim_on_virtual(tmp_path, initial_q=(50.0, -200.0, 0.9, 0.0), homed=False) as (path, sim):
+    with sim_on_virtual(tmp_path, initial_q=(50.0, -200.0, 0.9, 0.0), homed=False,
+                        edit=_switch_at_2_mm) as (path, sim):
         slow = HomingConfig(21, 2.0, speed_switch=5.0, speed_zero=1.0, acceleration=100.0, timeout_s=0.3)
         result, _ = _home(path, 0, slow)
         assert not result.homed and "not attained within timeout_s = 0.3 s" in result.detail
@@ -136,7 +142,8 @@ def test_a_switch_beyond_the_travel_is_a_homing_error(tmp_path):
 
 
 def test_ctrl_c_halts_the_homing(tmp_path):
-    with sim_on_virtual(tmp_path, initial_q=(50.0, -200.0, 0.9, 0.0), homed=False) as (path, sim):
+    with sim_on_virtual(tmp_path, initial_q=(50.0, -200.0, 0.9, 0.0), homed=False,
+                        edit=_switch_at_2_mm) as (path, sim):
         t0 = time.monotonic()
         result, _ = _home(path, 0, HomingConfig(21, 2.0, **FAST),
                           stop_requested=lambda: time.monotonic() - t0 > 0.3)
@@ -177,8 +184,9 @@ def test_allow_unhomed_runs_and_home_homes_first(tmp_path, capsys):
         assert code == 0, captured.err
         assert "not homed since power-on; starting anyway" in captured.err
         assert not any(d.homing.homed for d in sim.drives)
-    with sim_on_virtual(tmp_path, initial_q=q0, homed=False) as (path, sim):
-        cli("run", "--config", str(path), *SCENARIO, "--home", "--out", str(tmp_path / "r3"))
+    with sim_on_virtual(tmp_path, homed=False) as (path, sim):
+        # from the middle of the joint limits: homed, the pose is the start tip and the run starts
+        assert cli("run", "--config", str(path), *SCENARIO, "--home", "--out", str(tmp_path / "r3")) == 0
         assert all(d.homing.homed for d in sim.drives)
 
 
@@ -213,7 +221,8 @@ def test_home_homes_every_axis_that_needs_it_against_sim_drives(tmp_path):
         lines = done.stdout.splitlines()
         assert [ln.split(" method")[0] for ln in lines] == [f"q{i} (node {i})" for i in range(1, 5)]
         assert all(" homed in " in ln for ln in lines), done.stdout
-        assert "position 2.02 mm" in lines[0] or "position 2.0" in lines[0]
+        assert "position 49.0" in lines[0] and "position -194.6" in lines[1]
+        assert "position 1.028 rad" in lines[2] and "position 0 rad" in lines[3]
         # every drive's last controlword (SDO download of 0x6040) is disable voltage, and it
         # went back to CSP (0x6060 = 8) after it
         for node in range(1, 5):

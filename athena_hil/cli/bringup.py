@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 import time
 
@@ -79,9 +80,12 @@ def _open(cfg):
 # --------------------------------------------------------------------------- probe
 def _cmd_probe(args: argparse.Namespace, cfg) -> int:
     from athena_hil.drivers.configuration import node_plan
+    from athena_hil.drivers.constants import NMT_STOPPED
     from athena_hil.drivers.probe import probe_node
     from athena_hil.drivers.sdosession import SdoSession
 
+    # canopen logs every unanswered upload (a scan has many); the probe reports them itself
+    logging.getLogger("canopen").setLevel(logging.ERROR)
     configured = {a.node_id: (i, a.name) for i, a in enumerate(cfg.drives.axes)}
     extra = [n for n in range(1, 128) if n not in configured] if args.scan else []
     listen_s = args.listen if args.listen is not None else 2.5 * cfg.drives.heartbeat_producer_s
@@ -94,7 +98,9 @@ def _cmd_probe(args: argparse.Namespace, cfg) -> int:
             for n in ids:
                 hb = session.heartbeats[n]
                 i, axis = configured.get(n, (None, None))
-                probes.append(probe_node(session.sdo[n], n, axis=axis,
+                # a node whose heartbeat says STOPPED serves no SDO: not asked
+                port = _Silent() if hb.state == NMT_STOPPED else session.sdo[n]
+                probes.append(probe_node(port, n, axis=axis,
                                          plan=node_plan(cfg, i) if i is not None else None,
                                          nmt_state=hb.state, heartbeat_period_s=hb.period_s))
     finally:
@@ -104,6 +110,14 @@ def _cmd_probe(args: argparse.Namespace, cfg) -> int:
     else:
         print(format_probe_table(probes))
     return EXIT_OK if all(p.answers_sdo for p in probes if p.axis) else EXIT_REFUSED
+
+
+class _Silent:
+    """The SDO port of a node in STOPPED: every transfer is unanswered, without a wait."""
+
+    def read(self, index: int, subindex: int) -> int:
+        from athena_hil.drivers.configuration import SdoNoAnswer
+        raise SdoNoAnswer("STOPPED: no SDO served")
 
 
 def _present(session, node_id: int) -> bool:

@@ -49,4 +49,4 @@ simulator:
   max_velocity: [100.0, 100.0, 3.0, 6.0]
   max_acceleration: [2000.0, 2000.0, 60.0, 120.0]
   bandwidth_hz: 30.0
-  home_switch: [2.0, -145.0, 0.0, 0.0]
+  home_switch: [49.0, -194.66, 0.0, 0.0]

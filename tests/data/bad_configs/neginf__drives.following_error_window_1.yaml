@@ -64,21 +64,21 @@ drives:
     counts_per_unit: 1000.0
     sign: 1
     offset_counts: 0
-    homing: {method: 21, offset: 2.0, speed_switch: 20.0, speed_zero: 2.0, acceleration: 200.0,
+    homing: {method: 21, offset: 49.0, speed_switch: 20.0, speed_zero: 2.0, acceleration: 200.0,
       timeout_s: 15.0}
   - name: q2
     node_id: 2
     counts_per_unit: 1000.0
     sign: 1
     offset_counts: 0
-    homing: {method: 19, offset: -145.0, speed_switch: 20.0, speed_zero: 2.0, acceleration: 200.0,
+    homing: {method: 19, offset: -194.66, speed_switch: 20.0, speed_zero: 2.0, acceleration: 200.0,
       timeout_s: 15.0}
   - name: q3
     node_id: 3
     counts_per_unit: 100000.0
     sign: 1
     offset_counts: 0
-    homing: {method: 37, offset: 0.9, timeout_s: 2.0}
+    homing: {method: 37, offset: 1.028, timeout_s: 2.0}
   - name: q4
     node_id: 4
     counts_per_unit: 100000.0
@@ -90,4 +90,4 @@ simulator:
   max_velocity: [100.0, 100.0, 3.0, 6.0]
   max_acceleration: [2000.0, 2000.0, 60.0, 120.0]
   bandwidth_hz: 30.0
-  home_switch: [2.0, -145.0, 0.0, 0.0]
+  home_switch: [49.0, -194.66, 0.0, 0.0]

@@ -109,11 +109,11 @@ drives:
     # homing: none (absolute encoder) or a CiA 402 method (0x6098) with the position the axis
     # reads at home (offset, 0x607C), speeds and acceleration in axis units; docs/bring-up.md.
     - {name: q1, node_id: 1, counts_per_unit: 1000.0,   sign: 1, offset_counts: 0,    # counts/mm
-       homing: {method: 21, offset: 2.0, speed_switch: 20.0, speed_zero: 2.0, acceleration: 200.0, timeout_s: 15.0}}
+       homing: {method: 21, offset: 49.0, speed_switch: 20.0, speed_zero: 2.0, acceleration: 200.0, timeout_s: 15.0}}
     - {name: q2, node_id: 2, counts_per_unit: 1000.0,   sign: 1, offset_counts: 0,    # counts/mm
-       homing: {method: 19, offset: -145.0, speed_switch: 20.0, speed_zero: 2.0, acceleration: 200.0, timeout_s: 15.0}}
+       homing: {method: 19, offset: -194.66, speed_switch: 20.0, speed_zero: 2.0, acceleration: 200.0, timeout_s: 15.0}}
     - {name: q3, node_id: 3, counts_per_unit: 100000.0, sign: 1, offset_counts: 0,    # counts/rad
-       homing: {method: 37, offset: 0.9, timeout_s: 2.0}}
+       homing: {method: 37, offset: 1.028, timeout_s: 2.0}}
     - {name: q4, node_id: 4, counts_per_unit: 100000.0, sign: 1, offset_counts: 0, homing: {method: 37, offset: 0.0, timeout_s: 2.0}}   # counts/rad
 
 bus:                       # passed to python-can's can.Bus(...)
@@ -126,5 +126,6 @@ simulator:                 # drivers/simulator.py motor model, per axis (mm or r
   max_acceleration: [2000.0, 2000.0, 60.0, 120.0]
   bandwidth_hz: 30.0
   # Home switch edge per axis (q1 q2 q3 q4, mm or rad), as the methods above expect it:
-  # q1 (21) active at and below 2 mm, q2 (19) active at and above -145 mm; q3, q4 unused (37).
-  home_switch: [2.0, -145.0, 0.0, 0.0]
+  # q1 (21) active at and below 49 mm, q2 (19) active at and above -194.66 mm; q3, q4 unused
+  # (37). The homed pose is then the start tip initial_tip_mm, so a run can start after `home`.
+  home_switch: [49.0, -194.66, 0.0, 0.0]
