@@ -4,7 +4,11 @@ Each row is one ``athena-hil run --sim`` (stepped clock, in-process through
 :func:`athena_hil.cli.main`, its own run directory) or, for SIGINT/SIGTERM, a
 real-time child process that gets the signal.  A row's checks read only what
 the run left on disk (``summary.json``, ``trajectory.csv``, ``timing.csv``,
-``can.log``), so the matrix checks the same record a person would look at.
+``can.log``), so the matrix checks the same record a person would look at, and
+it judges the drives by the bus: every run a row makes also gets the checks of
+:func:`athena_hil.sim.matrix_checks.check_run_end` (every drive confirmed
+disabled by statusword, the measured tip inside the workspace and at its stop
+point, the commanded and measured acceleration per axis and as a vector).
 
 Definitions used in the columns:
 
@@ -16,18 +20,24 @@ Definitions used in the columns:
   zero: the drives follow those setpoints.  After a quick stop the setpoints are
   held and the drives brake on their own (0x6085), so it is measured on the
   drives: the quick stop's cycle plus the SYNC periods until the last SYNC after
-  which a drive's TPDO1 position (can.log) still changed.
-- **max |a| during the stop**: from that event to the end of the run; the
-  commanded tip acceleration (trajectory.csv) for controlled stops, the tip
-  acceleration of the measured joint positions (FK of the TPDO1 positions,
-  second differences per SYNC) for quick stops.  For quick stops the measured
-  joint deceleration is reported too and checked against 0x6085 (the joint's
-  ``max_acceleration``).
+  which a drive's TPDO1 position (can.log) still changed.  Without feedback
+  after the quick stop, it ends with the cycle of the last RPDO1 target change
+  on the bus.
+- **max |a| during the stop**, per axis and as a vector: from that event to the
+  end of the run; the commanded tip acceleration (trajectory.csv) for controlled
+  stops, the tip acceleration of the measured joints (FK of the TPDO1 positions,
+  second differences per SYNC) for quick stops, checked against the 0x6085 ramps
+  at the tip.  For quick stops the measured joint deceleration is reported too
+  and checked against 0x6085 (the joint's ``max_acceleration``).
+- **measured tip**: the least distance to the workspace over the run (< 0:
+  outside) and the distance from where the drives rest to the commanded stop
+  point (``final_commanded_tip_mm``).
 - **records lost**: ``summary.json`` ``records.records_lost`` plus any
   difference between trajectory.csv rows and ``cycles``; must be 0.
 - **exit status**: every row expects an outcome (``summary.json`` ``outcome``) and
   its exit status: a fault row a fault stop (exit 4), a signal row an operator stop
-  (exit 0), a row without a stop a completed run (exit 0), a refused start exit 5.
+  (exit 0), a row without a stop a completed run (exit 0), a refused start exit 5,
+  a start interrupted by a signal exit 130.
 """
 
 from __future__ import annotations
