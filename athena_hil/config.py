@@ -202,6 +202,7 @@ from athena_hil.drives_config import (  # noqa: E402  (it imports ConfigError an
     PdoMap,
     PdoObject,
     SdoSetting,
+    axis_as_dict,
     bus_warnings,
     parse_bus,
     parse_drives,
@@ -839,4 +840,6 @@ def load_config(path: str | Path | None = None) -> RobotConfig:
 
 def config_as_dict(cfg: RobotConfig) -> dict:
     """The validated configuration as plain data (for printing and summaries)."""
-    return dataclasses.asdict(cfg)
+    out = dataclasses.asdict(cfg)
+    out["drives"]["axes"] = [axis_as_dict(a) for a in cfg.drives.axes]
+    return out

@@ -13,6 +13,7 @@ and :func:`parse_bus`.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import re
 from dataclasses import dataclass, field
@@ -539,6 +540,25 @@ def _check_drive_numbers(sec: Section, drives: DrivesConfig, ids: list[int]) -> 
     if abs(timeout_ms - round(timeout_ms)) > 1e-6 or round(timeout_ms) > 0xFFFF:
         raise sec.error("master_heartbeat_timeout_s", drives.master_heartbeat_timeout_s,
                         "a whole number of ms up to 65.535 s (0x1016 consumer time)")
+
+
+def axis_as_dict(axis: AxisDrive) -> dict:
+    """An axis as check-config prints it: objects in hex, the PDO layout by PDO, the keys
+    left at their defaults left out."""
+    out = {"name": axis.name, "node_id": axis.node_id, "counts_per_unit": axis.counts_per_unit,
+           "sign": axis.sign, "offset_counts": axis.offset_counts,
+           "velocity_counts_per_unit": axis.velocity_factor,
+           "acceleration_counts_per_unit": axis.acceleration_factor,
+           "homing": "none" if axis.homing is None else dataclasses.asdict(axis.homing),
+           "eds": axis.eds}
+    if axis.identity is not None:
+        out["identity"] = {"vendor_id": f"0x{axis.identity.vendor_id:08X}",
+                           "product_code": f"0x{axis.identity.product_code:08X}"}
+    if axis.sdo:
+        out["sdo"] = [f"{w.where} = {w.value}" for w in axis.sdo]
+    out["pdo"] = "default" if axis.pdo is None else {
+        m.label: " ".join(f"0x{o.index:04X}:{o.subindex:02X}" for o in m.objects) for m in axis.pdo}
+    return out
 
 
 # --------------------------------------------------------------------------- bus
