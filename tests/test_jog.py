@@ -63,6 +63,19 @@ def test_a_joint_jog_stops_before_the_joint_limit(tmp_path):
         assert _disabled(sim)
 
 
+def test_a_joint_jog_stops_before_the_tip_leaves_the_workspace(tmp_path):
+    from athena_hil.core.kinematics import Kinematics
+    from athena_hil.core.watchdog import Watchdog
+
+    with sim_on_virtual(tmp_path, initial_q=Q0) as (path, sim):
+        out = tmp_path / "jog"
+        assert cli("jog", "q3", "0.1", "--duration", "10", "--config", str(path), "--out", str(out)) == 0
+        s = _summary(out)
+        assert s["stopped"] == "workspace limit" and s["moved"][2] > 0.005
+        kin = Kinematics.from_config(DEFAULT_CFG)
+        assert Watchdog(DEFAULT_CFG, kin).check_pose(s["final_tip_mm"], s["final_q"][3]) == ()
+
+
 def test_a_joint_next_to_its_limit_is_refused_toward_it(tmp_path, capsys):
     lo, hi = DEFAULT_CFG.limits.joints.position[0]
     with sim_on_virtual(tmp_path, initial_q=(hi - 0.5, *Q0[1:])) as (path, _):

@@ -12,10 +12,11 @@ The bounds: a joint jog at most :data:`JOG_SPEED_FRACTION` of the joint's
 ``limits.joints.max_velocity`` (ramped at that fraction of its max_acceleration), a tip
 move at :data:`TIP_SPEED_MM_S` and at most :data:`MAX_TIP_MOVE_MM`.  The jog stops (the
 smoother brakes to rest) at its duration or distance, before the joint limits (with
-:data:`LIMIT_CLEARANCE_FRACTION` of the range as clearance), on Ctrl-C; it quick-stops on
-any drive event (a fault, an EMCY, a following error, a lost heartbeat or feedback) and on
-a setpoint outside the joint limits or, for the tip, outside the workspace.  A joint jog
-keeps the other joints' setpoints where they were measured.
+:data:`LIMIT_CLEARANCE_FRACTION` of the range as clearance) and before the tip leaves the
+workspace (the watchdog's pose check along the path, planned before the start), on
+Ctrl-C; it quick-stops on any drive event (a fault, an EMCY, a following error, a lost
+heartbeat or feedback) and on a setpoint outside the joint limits.  A joint jog keeps the
+other joints' setpoints where they were measured.
 """
 
 from __future__ import annotations
@@ -41,6 +42,10 @@ TIP_SPEED_MM_S = 2.0
 TIP_ACCEL_MM_S2 = 20.0
 MAX_TIP_MOVE_MM = 10.0
 LIMIT_CLEARANCE_FRACTION = 0.01  # of the joint's range: the jog comes to rest this far inside
+#: Path samples of the workspace check (the watchdog's pose check, about 1 ms each): per joint
+#: (mm, mm, rad, rad; the tip moves up to about 400 mm/rad x the q3 step), and along a tip move.
+WORKSPACE_STEP = (0.05, 0.05, 0.0002, 0.001)
+TIP_STEP_MM = 0.1
 SETTLE_S = 0.3                  # held at rest before the disable
 DEFAULT_DURATION_S = 2.0
 EXIT_OK, EXIT_FAULT_STOP, EXIT_REFUSED = 0, 4, 5
@@ -59,10 +64,14 @@ class JogPath:
     accel: float                               # of s, per second^2
     s_end: float                               # the jog comes to rest at or before this s
     duration_s: float | None                   # ... or once this has passed
+    end_reason: str = "distance"               # what s_end is: distance, joint/workspace limit
 
 
-def joint_path(cfg, q0: Sequence[float], axis: str, velocity: float, duration_s: float) -> JogPath:
-    """One joint at ``velocity`` (axis units/s) for ``duration_s``, the others held at ``q0``."""
+def joint_path(cfg, kin: Kinematics, q0: Sequence[float], axis: str, velocity: float,
+               duration_s: float) -> JogPath:
+    """One joint at ``velocity`` (axis units/s) for ``duration_s``, the others held at ``q0``;
+    it comes to rest before its joint limit and before the tip leaves the workspace (unless
+    the tip starts outside it: then the joint limits alone bound it, with a warning)."""
     if axis not in AXIS_NAMES:
         raise JogRefused(f"axis {axis!r}: expected one of {', '.join(AXIS_NAMES)}")
     i = AXIS_NAMES.index(axis)
@@ -87,8 +96,40 @@ def joint_path(cfg, q0: Sequence[float], axis: str, velocity: float, duration_s:
         q = list(q0)
         q[i] = q0[i] + sign * s
         return tuple(q)
+    travel = min(room, abs(velocity) * (duration_s + cfg.timing.accel_time_s))
+    free = _inside_for(cfg, kin, q_at, travel, WORKSPACE_STEP[i])
+    if free is None:
+        print(f"warning: the tip at {q0} is outside the workspace; only {axis}'s joint limits "
+              "bound this jog", file=sys.stderr)
+    elif free <= 0:
+        raise JogRefused(f"jog {axis} {velocity:+g} {unit}: the tip would leave the workspace at once; "
+                         "jog the other way")
+    end, why = (room, "joint limit") if free is None or free >= travel else (free, "workspace limit")
     return JogPath(f"{axis} {velocity:+g} {unit} for {duration_s:g} s", q_at, abs(velocity),
-                   JOG_SPEED_FRACTION * j.max_acceleration[i], room, duration_s)
+                   JOG_SPEED_FRACTION * j.max_acceleration[i], end, duration_s, why)
+
+
+def _inside_for(cfg, kin: Kinematics, q_at: Callable[[float], tuple[float, ...]], s_max: float,
+                step: float) -> float | None:
+    """How far along the path (0..``s_max``, sampled every ``step``) the tip stays inside the
+    workspace and the joint limits (the watchdog's pose check), less one step; ``s_max`` if
+    it never leaves; None if the start itself is outside."""
+    from athena_hil.core.kinematics import FKError
+    from athena_hil.core.watchdog import Watchdog
+
+    watchdog = Watchdog(cfg, kin)
+    n = max(1, math.ceil(s_max / step))
+    for k in range(n + 1):
+        s = min(k * step, s_max)
+        q = q_at(s)
+        try:
+            tip = kin.fk([float(c) for c in q[:3]], tip_guess_mm=cfg.initial_tip_mm)
+            outside = bool(watchdog.check_pose([float(c) for c in tip], float(q[3])))
+        except FKError:
+            outside = True
+        if outside:
+            return None if k == 0 else max(0.0, s - 2 * step)
+    return s_max
 
 
 def tip_path(cfg, kin: Kinematics, q0: Sequence[float], move_mm: Sequence[float]) -> JogPath:
@@ -106,11 +147,14 @@ def tip_path(cfg, kin: Kinematics, q0: Sequence[float], move_mm: Sequence[float]
     problems = Watchdog(cfg, kin).check_pose(end, float(q0[3]))
     if problems:
         raise JogRefused(f"--tip: the end tip {[round(c, 3) for c in end]} mm is outside the limits: "
-                         f"{'; '.join(problems)}")
+                         f"{problems[0]}")
 
     def q_at(s: float) -> tuple[float, ...]:
         q = kin.ik([t + s * u for t, u in zip(tip0, unit, strict=True)])
         return (*(float(c) for c in q), float(q0[3]))
+    if _inside_for(cfg, kin, q_at, length, TIP_STEP_MM) != length:
+        raise JogRefused(f"--tip: the line from {[round(c, 3) for c in tip0]} to "
+                         f"{[round(c, 3) for c in end]} mm leaves the limits on the way")
     return JogPath(f"tip by {[round(d, 3) for d in move_mm]} mm", q_at, TIP_SPEED_MM_S,
                    TIP_ACCEL_MM_S2, length, None)
 
@@ -174,7 +218,7 @@ def run_jog(drives, cfg, path: JogPath, stop_requested: Callable[[], bool]) -> J
             return outcome
         rest_ticks = rest_ticks + 1 if s_axis.at_rest else 0
         scheduler.end_cycle()
-    outcome.completed = stopping in ("duration", "distance", "joint limit", "Ctrl-C")
+    outcome.completed = stopping in ("duration", "distance", "joint limit", "workspace limit", "Ctrl-C")
     outcome.stopped = stopping
     return outcome
 
@@ -188,7 +232,7 @@ def _stop_reason(path: JogPath, s_axis: AxisSmoother, t: float, t_s: float,
     if path.duration_s is not None and t + 1e-9 >= path.duration_s:
         return "duration"
     if path.s_end - s_axis.p <= s_axis.stopping_distance(path.accel) + abs(s_axis.v) * t_s:
-        return "distance" if path.duration_s is None else "joint limit"
+        return path.end_reason
     return ""
 
 
@@ -237,7 +281,7 @@ def jog_main(args: argparse.Namespace, cfg) -> int:
             drives.configure()
             q0 = drives.measure(0)
             path = (tip_path(cfg, kin, q0, args.tip) if args.tip is not None
-                    else joint_path(cfg, q0, args.axis, args.velocity, args.duration))
+                    else joint_path(cfg, kin, q0, args.axis, args.velocity, args.duration))
             summary.update(jog=path.label, start_q=list(q0))
             drives.enable(0)
             print(f"jog: {path.label} (Ctrl-C stops)", flush=True)
