@@ -13,7 +13,8 @@ knows its expectation.
 The corpus covers: every number of the shipped file (scalars, list elements,
 the drives.axes entries) given text, NaN, +inf and -inf; every list shortened
 and lengthened; every section missing or not a mapping; YAML syntax errors with
-their line and column; a file that is empty, only comments, a list, not UTF-8.
+their line and column; a file that is empty, only comments, a list, not UTF-8; the
+drives' EDS, SDO writes, PDO layouts and identity, and the bus section.
 """
 
 from __future__ import annotations
@@ -116,6 +117,32 @@ def text_edit(text: str, old: str, new: str) -> tuple[str, int]:
     return "\n".join(lines), i + 2
 
 
+def _drive_cases():
+    """(name, path edited, its new value, the key named, what the message says)."""
+    axes = ("drives", "axes")
+    feedback = [0x6041, 0x6064]
+    command = [0x6040, 0x607A]
+    return [
+        ("eds_not_found", axes + (0, "eds"), "no_such_drive.eds", "drives.axes[0].eds", "not found"),
+        ("sdo_unknown_object", axes + (1, "sdo"), [{"index": 0x2999, "subindex": 0, "value": 1}],
+         "drives.axes[1].sdo[0].index", "an object of the axis's EDS"),
+        ("sdo_read_only", axes + (1, "sdo"), [{"index": 0x6041, "subindex": 0, "value": 1}],
+         "drives.axes[1].sdo[0].index", "a writable object"),
+        ("sdo_out_of_range", axes + (1, "sdo"), [{"index": 0x6060, "subindex": 0, "value": 300}],
+         "drives.axes[1].sdo[0].value", "in -128..127"),
+        ("pdo_not_mappable", axes + (2, "pdo"), {"rpdo1": command, "tpdo1": feedback + [0x6065]},
+         "drives.axes[2].pdo.tpdo1[2]", "mappable into a TPDO"),
+        ("pdo_over_64_bits", axes + (2, "pdo"), {"rpdo1": command, "tpdo1": feedback + [0x606C]},
+         "drives.axes[2].pdo.tpdo1", "at most 64 bits"),
+        ("pdo_command_split", axes + (3, "pdo"), {"rpdo1": [0x6040], "rpdo2": [0x607A], "tpdo1": feedback},
+         "drives.axes[3].pdo", "in the same PDO"),
+        ("pdo_no_position_actual", axes + (3, "pdo"), {"rpdo1": command, "tpdo1": [0x6041]},
+         "drives.axes[3].pdo", "0x6064 mapped into a TPDO"),
+        ("identity_incomplete", axes + (0, "identity"), {"vendor_id": 1},
+         "drives.axes[0].identity.product_code", "is missing"),
+    ]
+
+
 def main() -> None:
     if OUT.exists():
         shutil.rmtree(OUT)
@@ -209,6 +236,14 @@ def main() -> None:
     body, line = text_edit(text, "  L_mm: 400.0", "  L_mm: 400.0\x00")
     c.write("syntax__nul_byte", f"line {line}, column {len('  L_mm: 400.0') + 1}",
             "control characters", body)
+
+    # -- the drives' EDS, SDO writes, PDO layouts and identity; the bus
+    for name, edit_path, value, key, says in _drive_cases():
+        c.document(f"drives__{name}", key, says, edited(data, edit_path, value))
+    c.document("bus__interface_missing", "bus.interface", "is missing",
+               edited(data, ("bus", "interface"), delete=True))
+    c.document("bus__channel_list", "bus.channel", "a channel name or number",
+               edited(data, ("bus", "channel"), ["can0", "can1"]))
 
     # -- whole-file problems
     (OUT / "empty.yaml").write_bytes(b"")
