@@ -56,7 +56,7 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable, NamedTuple, Sequence
 
 import can
 import yaml
@@ -145,6 +145,13 @@ class MatrixRow:
 
 def _round(x: float | None, digits: int = 4) -> float | None:
     return None if x is None or not math.isfinite(x) else round(x, digits)
+
+
+class ExpectedEvent(NamedTuple):
+    """An event a row's run must record: its kind, and a text its detail contains ("node N"
+    also matches its node_id)."""
+    kind: str
+    detail: str = ""
 
 
 @dataclass(frozen=True)
@@ -339,9 +346,9 @@ def _check_nothing_after(ctx: Context, run: RunRecord, qs_row: int, fails: list[
 def check_quick_stop(ctx: Context, run: RunRecord, row: MatrixRow, fault_s: float,
                      kinds: Sequence[str], bound_s: float, *, feedback_after: bool = True,
                      contains: str = "", quick_stop_on_bus: bool = True,
-                     also: Sequence[tuple[str, str]] = ()) -> None:
+                     also: Sequence[ExpectedEvent] = ()) -> None:
     """A drive-side fault: ``kinds[0]`` detected within ``bound_s`` of the fault, every other
-    expected event (``kinds[1:]`` with ``contains``, ``also`` as (kind, detail text)) at or
+    expected event (``kinds[1:]`` with ``contains``, and ``also``) at or
     after it; quick stop; per node, every RPDO1 from its quick stop on carries the target it
     had before (can.log); the drives at rest (measured) before the hold ends, joint deceleration
     within 0x6085; the measured and the commanded tip acceleration against their bounds."""
@@ -351,8 +358,8 @@ def check_quick_stop(ctx: Context, run: RunRecord, row: MatrixRow, fault_s: floa
     row.records_lost = records_lost(run, fails)
     ev = _expect_event(run, kinds[0], fault_s, bound_s, fails, contains)
     end_s = len(run.traj) * ctx.t_s
-    for kind, text in [(k, contains) for k in kinds[1:]] + list(also):
-        _expect_event(run, kind, fault_s, end_s - fault_s, fails, text)
+    for kind, detail in [ExpectedEvent(k, contains) for k in kinds[1:]] + list(also):
+        _expect_event(run, kind, fault_s, end_s - fault_s, fails, detail)
     states = run.states()
     qs_row = next((i for i, s in enumerate(states) if s == "QUICK_STOP"), None)
     if qs_row is None:
@@ -392,13 +399,12 @@ def _bus_standstill_s(ctx: Context, run: RunRecord, fault_s: float) -> float | N
     last = matrix_bus.last_target_change(bus)
     if last is None:
         return None
-    node, _, target = last
-    k = next(i for i, s in enumerate(scales) if s.node_id == node)
+    k = next(i for i, s in enumerate(scales) if s.node_id == last.node_id)
     ticks = [i for i, r in enumerate(run.traj) if r["sent"] == "1"
-             and scales[k].to_counts(float(r[Q_COLUMNS[k]])) == target]
+             and scales[k].to_counts(float(r[Q_COLUMNS[k]])) == last.target_counts]
     if not ticks:
-        run_fails = f"the last target change on the bus (node {node}: {target}) is no recorded setpoint"
-        raise ValueError(run_fails)
+        raise ValueError(f"the last target change on the bus (node {last.node_id}: {last.target_counts}) "
+                         "is no recorded setpoint")
     return max(0.0, (ticks[-1] + 1) * ctx.t_s - fault_s)
 
 
@@ -518,7 +524,7 @@ def _drive_fault_case(spec: str, kind: str, expected: str, event: str, bound: Ca
                       feedback_after: bool = True, fast: bool = False, moving_node: bool = False,
                       quick_stop_on_bus: bool = True, end: EndExpectation = EndExpectation.CONFIRMED,
                       measured_end: bool = True, single_drive: bool = False,
-                      events: Sequence[str] = (), also: Sequence[tuple[str, str]] = ()) -> Case:
+                      events: Sequence[str] = (), also: Sequence[ExpectedEvent] = ()) -> Case:
     def run(ctx: Context, work: Path, row: MatrixRow) -> None:
         text = spec
         if moving_node:
@@ -549,9 +555,9 @@ def single_drive_end_bound(ctx: Context, detect_s: float, direction=(0.0, 0.0, 1
     return ctx.cfg.watchdog.tip_deviation_mm + worst * (detect_s + ctx.t_s)
 
 
-def _every_node(kind: str) -> list[tuple[str, str]]:
+def _every_node(kind: str) -> list[ExpectedEvent]:
     """The event ``kind`` for each axis node of the shipped config (1..4)."""
-    return [(kind, f"node {n} ") for n in (1, 2, 3, 4)]
+    return [ExpectedEvent(kind, f"node {n} ") for n in (1, 2, 3, 4)]
 
 
 def _stale_bound(ctx: Context) -> float:
@@ -616,7 +622,7 @@ def drive_cases() -> list[Case]:
                           "drives: their own SYNC/heartbeat-loss reaction must stop them)",
                           "drive_bus_off", two, feedback_after=False, fast=True,
                           quick_stop_on_bus=False, end=EndExpectation.BUS_OFF, measured_end=False,
-                          also=[("drive_send_error", "")] + _every_node("drive_feedback_stale")),
+                          also=[ExpectedEvent("drive_send_error")] + _every_node("drive_feedback_stale")),
         _drive_fault_case(f"bus_silence@{FAULT_S:g}", "bus_silence",
                           "FEEDBACK_STALE on every node within 3 feedback periods; quick stop",
                           "drive_feedback_stale", _stale_bound, feedback_after=False,

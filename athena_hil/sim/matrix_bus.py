@@ -184,12 +184,20 @@ def disable_reports(bus: BusLog) -> list[NodeDisable]:
 
 # --------------------------------------------------------------------------- held targets
 @dataclass(frozen=True, slots=True)
+class TargetOnBus:
+    """An RPDO1 target of one node, at the SYNC it acts at."""
+    node_id: int
+    sync: int
+    target_counts: int
+
+
+@dataclass(frozen=True, slots=True)
 class HeldTargets:
     """The RPDO1 targets of one node from its quick stop on."""
     node_id: int
     quick_stop_sync: int | None      # index of the SYNC after the node's first quick-stop RPDO1; None: none
     before_counts: int | None        # the target of the node's last RPDO1 before its quick stop
-    changed: tuple[tuple[int, int], ...]   # (SYNC, target) of every RPDO1 after it that differs
+    changed: tuple[TargetOnBus, ...]  # every RPDO1 from the quick stop on whose target differs
 
 
 def targets_after_quick_stop(bus: BusLog, from_index: int = 0) -> list[HeldTargets]:
@@ -205,18 +213,19 @@ def targets_after_quick_stop(bus: BusLog, from_index: int = 0) -> list[HeldTarge
             out.append(HeldTargets(n, None, None, ()))
             continue
         before = rpdo[k - 1].target_counts if k > 0 else rpdo[k].target_counts
-        changed = tuple((c.sync, c.target_counts) for c in rpdo[k:] if c.target_counts != before)
+        changed = tuple(TargetOnBus(n, c.sync, c.target_counts) for c in rpdo[k:] if c.target_counts != before)
         out.append(HeldTargets(n, rpdo[k].sync, before, changed))
     return out
 
 
-def last_target_change(bus: BusLog) -> tuple[int, int, int] | None:
-    """(node, SYNC, target counts) of the last RPDO1 on the bus whose target differs from
-    that node's previous one: after it the setpoints on the bus stand still."""
-    last = None
+def last_target_change(bus: BusLog) -> TargetOnBus | None:
+    """The last RPDO1 on the bus whose target differs from that node's previous one: after it
+    the setpoints on the bus stand still."""
+    last: Command | None = None
+    last_node = 0
     for n, node in bus.nodes.items():
         rpdo = node.rpdo1()
         for a, b in zip(rpdo, rpdo[1:], strict=False):   # pairwise
-            if a.target_counts != b.target_counts and (last is None or b.index > last[0]):
-                last = (b.index, n, b.sync, b.target_counts)
-    return None if last is None else last[1:]
+            if a.target_counts != b.target_counts and (last is None or b.index > last.index):
+                last, last_node = b, n
+    return None if last is None else TargetOnBus(last_node, last.sync, last.target_counts)

@@ -288,9 +288,9 @@ class MeasuredStop:
             if h.quick_stop_sync is None:
                 out.append(f"node {h.node_id}: no quick stop (RPDO1 with controlword 0x02) on the bus")
             elif h.changed:
-                sync, target = h.changed[0]
-                out.append(f"node {h.node_id}: RPDO1 at SYNC {sync} after its quick stop carries target "
-                           f"{target}, the last before it was {h.before_counts} ({len(h.changed)} such)")
+                first = h.changed[0]
+                out.append(f"node {h.node_id}: RPDO1 at SYNC {first.sync} after its quick stop carries target "
+                           f"{first.target_counts}, the last before it was {h.before_counts} ({len(h.changed)} such)")
         return out
 
 
