@@ -197,8 +197,10 @@ def test_full_matrix_passes():
 
 
 @pytest.mark.fault_matrix
-@pytest.mark.parametrize("case", [pytest.param(c, marks=pytest.mark.xfail(strict=True, reason=c.known_defect))
-                                  for c in DEFECTS], ids=[c.fault.split(" along")[0] for c in DEFECTS])
+@pytest.mark.skipif(not DEFECTS, reason="no row shows a known product defect")
+@pytest.mark.parametrize("case", [pytest.param(c, marks=pytest.mark.xfail(strict=True, reason=c.known_defect),
+                                               id=c.fault.split(" along")[0]) for c in DEFECTS]
+                         or [pytest.param(None, id="none")])
 def test_row_with_a_known_product_defect_fails(case, tmp_path):
     row = fm.run_case(CTX, case, tmp_path)
     assert row.passed, (row.observed, row.failures)
@@ -355,11 +357,11 @@ def test_accelerations_above_their_bounds_fail(emcy_run):
 def test_every_expected_event_is_checked_not_only_the_first(emcy_run):
     row = fm.MatrixRow("emcy", "emcy", "-")
     fm.check_quick_stop(CTX, emcy_run, row, 1.0, ("drive_emcy", "drive_fault"), 2 * CTX.t_s, contains="node 2",
-                        also=[("drive_fault", "node 2 ")])
+                        also=[fm.ExpectedEvent("drive_fault", "node 2 ")])
     assert row.failures == []
     row = fm.MatrixRow("emcy", "emcy", "-")
     fm.check_quick_stop(CTX, emcy_run, row, 1.0, ("drive_emcy", "drive_fault"), 2 * CTX.t_s, contains="node 2",
-                        also=[("drive_heartbeat_lost", "node 1 ")])
+                        also=[fm.ExpectedEvent("drive_heartbeat_lost", "node 1 ")])
     assert len(row.failures) == 1 and row.failures[0].startswith("no drive_heartbeat_lost event with 'node 1 '")
 
 

@@ -153,9 +153,9 @@ def test_a_slide_without_fault_runs_to_the_end(tmp_path):
 # --------------------------------------------------------------------------- the records
 @pytest.fixture(scope="module")
 def emcy_run(tmp_path_factory) -> Path:
-    """Table 1 with an EMCY (a drive fault: quick stop) at 1 s."""
+    """Table 1 with an EMCY (a drive fault: quick stop) at 0.5 s, while x cruises at v1."""
     out = tmp_path_factory.mktemp("measured") / "run"
-    assert run_sim(out, "--fault", "emcy@1:2") == 4
+    assert run_sim(out, "--fault", "emcy@0.5:2") == 4
     return out
 
 

@@ -39,23 +39,9 @@ SLIDE_CENTRE_MM = (198.0, 146.0)
 SLIDE_KINDS = ("rpdo_drop", "following_error")
 SLIDE_NODES = (1, 2, 3)
 SIGNAL_POINTS = ("configured", "enabled")
-# Rows that show a defect of the product; they fail until it is fixed.
-_MISBLAMED = ("the measured-tip supervision names q{blamed} (node {blamed}) as the drive that does not follow "
-              "while q{node} stopped, and stops the others on the path of the wrong joint: the drives end "
-              "{end} mm from the commanded stop point (bound 0.15 mm)")
-_JUMP = ("the compensating stop (the others back onto the path where q1 stands) steps q2's setpoint "
-         "{step} mm in one cycle against its motion (max_velocity x t_s, no acceleration limit): the healthy "
-         "q2 and q3 brake at their motors' limits (q2 2000 mm/s2, q3 45 rad/s2; max_acceleration 500, 10) "
-         "and the measured tip's |a| reaches {a} mm/s2")
-KNOWN_DEFECTS = {
-    ("rpdo_drop", 3, (-0.866, -0.5)): _MISBLAMED.format(blamed=2, node=3, end=0.31),
-    ("following_error", 2, (-0.866, -0.5)): _MISBLAMED.format(blamed=3, node=2, end=0.41),
-    ("following_error", 3, (-0.866, -0.5)): _MISBLAMED.format(blamed=2, node=3, end=0.46),
-    ("rpdo_drop", 1, (0.866, 0.5)): _JUMP.format(step=0.5, a="15,500"),
-    ("following_error", 1, (0.866, 0.5)): _JUMP.format(step=0.5, a="16,300"),
-    ("rpdo_drop", 1, (-0.866, -0.5)): _JUMP.format(step=0.5, a="19,100"),
-    ("following_error", 1, (-0.866, -0.5)): _JUMP.format(step=0.5, a="19,100"),
-}
+# Rows that show a defect of the product, by (kind, node, direction), with the defect: they
+# fail until it is fixed (tests/test_fault_matrix.py runs them as strict xfails).
+KNOWN_DEFECTS: dict[tuple[str, int, tuple[float, float]], str] = {}
 
 
 def slide_directions() -> list[tuple[float, float]]:
@@ -81,11 +67,24 @@ def _slide_detect_bound(ctx: fm.Context, rec: fm.RunRecord, joint: int, fault_s:
 
     k = round(fault_s / ctx.t_s)
     name = ("dq1_mm_s", "dq2_mm_s", "dq3_rad_s")[joint]
-    rate = abs(float(rec.traj[min(k, len(rec.traj) - 1)][name]))
-    tip_rate = float((tip_per_joint(ctx.kin, fm._tips(rec)[k]) ** 2).sum(axis=0)[joint] ** 0.5) * rate
-    if tip_rate == 0.0:
+    tips = fm._tips(rec)
+    react_s = (reaction_ticks(ctx.cfg) + 1) * ctx.t_s
+
+    def tip_rate(i: int) -> float:
+        i = min(i, len(rec.traj) - 1)
+        gain = float((tip_per_joint(ctx.kin, tips[i]) ** 2).sum(axis=0)[joint] ** 0.5)
+        return gain * abs(float(rec.traj[i][name]))
+
+    # The watchdog may slow the command after the fault (near a limit): the deviation grows
+    # at the slowest rate of the ticks until the bound taken at the fault's rate.
+    first = tip_rate(k)
+    if first == 0.0:
         return math.inf
-    return ctx.cfg.watchdog.tip_deviation_mm / tip_rate + (reaction_ticks(ctx.cfg) + 1) * ctx.t_s
+    ticks = math.ceil((ctx.cfg.watchdog.tip_deviation_mm / first + react_s) / ctx.t_s)
+    slowest = min(tip_rate(i) for i in range(k, k + ticks + 1))
+    if slowest == 0.0:
+        return math.inf
+    return ctx.cfg.watchdog.tip_deviation_mm / slowest + react_s
 
 
 def slide_case(kind: str, node: int, direction: tuple[float, float]) -> fm.Case:

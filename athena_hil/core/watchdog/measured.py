@@ -49,6 +49,9 @@ STANDSTILL_MM = 0.01
 STANDSTILL_FEEDBACKS = 2
 #: A compensation not at rest after this long ends in a quick stop all the same.
 COMPENSATION_TIMEOUT_S = 0.25
+#: Where more than one joint explains the measured tip, the one that stopped tracking its
+#: setpoints over this long (s) is the one that does not follow.
+TRACKING_WINDOW_S = 0.02
 
 #: The event kinds of this part.  A measured tip off the commanded one means a drive does
 #: not follow: its events are drive events (the run's outcome counts them as such).
@@ -242,20 +245,42 @@ class Compensation:
     joint (0..2).  Each cycle the target is the path's setpoint interpolated at the
     lagging joint's measured value (the most recent pair of setpoints around it), so
     the tip is where the watchdog verified it would be when that joint was there.  The
-    step toward it is limited to each joint's max_velocity per tick.
+    other joints go there within their limits, a step per tick of at most max_velocity
+    x t_s (``max_step``) that changes by at most max_acceleration x t_s^2 per tick
+    (``max_step_change``), in two phases, each with the joints in step with each other:
+      1. brake: from the steps they made last on the path, all come to rest in the same
+         number of ticks (the slowest joint's), so the tip goes on along the direction it
+         had, slowing down (what :class:`SingleDriveGuard` counts);
+      2. return: on the straight line in joint space to the goal, every joint the same
+         fraction of its way each tick, with one braked progress (:func:`_braked_step`),
+         so the tip stays near the chord between two tips inside the workspace.
     """
 
     def __init__(self, path: Sequence[HeldSetpoint], joint: int, node_id: int | None,
-                 started_tick: int, max_step: Sequence[float], timeout_ticks: int):
+                 started_tick: int, max_step: Sequence[float], max_step_change: Sequence[float],
+                 timeout_ticks: int):
         self.path = tuple(path)
         self.joint = joint
         self.node_id = node_id
         self.started_tick = started_tick
         self.max_step = tuple(max_step)
+        self.max_step_change = tuple(max_step_change)
         self.timeout_ticks = timeout_ticks
         self.target: HeldSetpoint | None = None
         self._still = 0
         self._last_tip: Tip | None = None
+        # Each joint's step per tick as the path left it (0 where the path has no two
+        # consecutive setpoints at its end), and the ticks they take to brake together.
+        last, before = (self.path[-1], self.path[-2]) if len(self.path) >= 2 else (None, None)
+        steps = [0.0] * 4
+        if last is not None and last.tick - before.tick == 1:
+            steps = [b - a for a, b in zip(before.q, last.q, strict=True)]
+        steps[joint] = 0.0
+        brake_ticks = max(math.ceil(abs(d) / a) for d, a in zip(steps, self.max_step_change, strict=True))
+        self._brake = [d / brake_ticks for d in steps] if brake_ticks else [0.0] * 4
+        self._steps = steps
+        self._brake_ticks = brake_ticks
+        self._progress_step = 0.0      # phase 2: the normalised distance moved per tick
 
     def on_path(self, q_lagging: float) -> HeldSetpoint | None:
         """The path's setpoint (and tip) where the lagging joint equals ``q_lagging``; None
@@ -280,9 +305,23 @@ class Compensation:
             return None
         self.target = goal
         q = list(held.q)
-        for k in range(4):
-            limit = self.max_step[k]
-            q[k] += max(-limit, min(limit, goal.q[k] - q[k]))
+        others = [k for k in range(4) if k != self.joint]
+        if self._brake_ticks > 0:
+            self._brake_ticks -= 1
+            for k in others:
+                self._steps[k] -= self._brake[k]
+                q[k] += 0.0 if self._brake_ticks == 0 else self._steps[k]
+        else:
+            # The way left, in units of each joint's step change: the joint furthest from
+            # its goal in those units sets the pace, the others take the same fraction.
+            change = self.max_step_change
+            left = [goal.q[k] - q[k] for k in range(4)]
+            way = max(abs(left[k]) / change[k] for k in others)
+            if way > 0.0:
+                pace = min(self.max_step[k] / change[k] for k in others)
+                self._progress_step = _braked_step(way, self._progress_step, pace, 1.0)
+                for k in others:
+                    q[k] += left[k] * (self._progress_step / way)
         q[self.joint] = q_lagging
         return (q[0], q[1], q[2], q[3])
 
@@ -297,6 +336,17 @@ class Compensation:
 
     def timed_out(self, tick: int) -> bool:
         return tick - self.started_tick > self.timeout_ticks
+
+
+def _braked_step(distance: float, last_step: float, max_step: float, max_change: float) -> float:
+    """This tick's step toward a goal ``distance`` away, from ``last_step``: at most
+    ``max_step``, at most ``max_change`` from the last, and never more than a stop in time
+    allows.  Braking from step s by ``max_change`` a tick covers about s^2 / (2 a) + s / 2,
+    so the step is held to the s that covers ``distance``; the last step lands on the goal."""
+    a = max_change
+    wanted = min(max_step, a * (math.sqrt(0.25 + 2.0 * abs(distance) / a) - 0.5))
+    wanted = math.copysign(min(wanted, abs(distance)), distance)
+    return max(last_step - a, min(last_step + a, wanted))
 
 
 def path_residual(path: Sequence[HeldSetpoint], tip_mm: Tip, q: Sequence[float], joint: int | None,
@@ -337,8 +387,11 @@ class SingleDriveGuard:
     (:func:`reaction_ticks`) has passed, so T is scaled (its direction kept) until, for
     every workspace limit and every joint, the tip would stay inside for that long after
     a lag of up to watchdog.tip_deviation_mm that no check notices:
-    margin - tip_deviation_mm + t_react * (inward speed) >= 0.  Far from every limit
-    nothing is scaled.
+    margin - tip_deviation_mm + t_react * (inward speed) >= 0.  The other drives then
+    brake within their max_acceleration (:class:`Compensation`): joint k from |A_k . T|
+    takes t_brake = |A_k . T| / a_k, in which the tip goes on at up to half its speed, so
+    the reaction time counts t_react + t_brake / 2 (t_brake grows with the scale: the
+    scale solves a quadratic).  Far from every limit nothing is scaled.
     """
 
     def __init__(self, cfg: RobotConfig, solver: TipSolver,
@@ -346,6 +399,7 @@ class SingleDriveGuard:
                  names: Sequence[str]):
         ws = cfg.limits.workspace
         self.reaction_s = reaction_ticks(cfg) * cfg.timing.setpoint_period_s
+        self._a_max = tuple(cfg.limits.joints.max_acceleration[:3])
         # A lag below the deviation limit goes unnoticed: it is taken from the margin first.
         self._undetected_mm = cfg.watchdog.tip_deviation_mm
         self._solver = solver
@@ -390,12 +444,15 @@ class SingleDriveGuard:
             self._gain_of = a
             self._gain = max(math.sqrt(inv[0][j] ** 2 + inv[1][j] ** 2 + inv[2][j] ** 2)
                              * math.sqrt(a[j][0] ** 2 + a[j][1] ** 2 + a[j][2] ** 2) for j in range(3))
-        reach = self._undetected_mm + self.reaction_s * speed * (1.0 + self._gain)
+        aT = [a[j][0] * T[0] + a[j][1] * T[1] + a[j][2] * T[2] for j in range(3)]
+        # The other drives' braking at this T (their deceleration is the joints' max_acceleration).
+        brake_s = max(abs(aT[k]) / self._a_max[k] for k in range(3))
+        reach = self._undetected_mm + (self.reaction_s + 0.5 * brake_s) * speed * (1.0 + self._gain)
         near = [b for b in range(len(self._names)) if m[b] < reach]
         if not near:
             return None
         best, what = 1.0, ""
-        aT = [a[j][0] * T[0] + a[j][1] * T[1] + a[j][2] * T[2] for j in range(3)]
+        r = self.reaction_s
         for b in near:
             n = self.normal(b, *tip)
             nT = n[0] * T[0] + n[1] * T[1] + n[2] * T[2]
@@ -403,7 +460,10 @@ class SingleDriveGuard:
                 # The inward speed with joint j stopped: n . (T + D_j (A_j . T)), D_j = -A^-1[:, j].
                 inward = nT - (n[0] * inv[0][j] + n[1] * inv[1][j] + n[2] * inv[2][j]) * aT[j]
                 if inward < 0.0:
-                    s = max(0.0, m[b] - self._undetected_mm) / (self.reaction_s * -inward)
+                    # At scale s the tip goes s * inward * (r + s * brake_s / 2) before rest:
+                    # the largest s that keeps it within the margin left.
+                    room = max(0.0, m[b] - self._undetected_mm) / -inward
+                    s = (2.0 * room / (r + math.sqrt(r * r + 2.0 * brake_s * room)))
                     if s < best:
                         best, what = s, (f"{self._names[b]}: {m[b]:.3f} mm from the limit, a stop of "
                                          f"{AXIS_NAMES[j]} would reach it within {self.reaction_s:g} s")
@@ -444,8 +504,12 @@ class MeasuredTip:
         self._index = {name: i for i, name in enumerate(AXIS_NAMES)}
         self._nodes = {a.name: a.node_id for a in cfg.drives.axes}
         self._max_step = tuple(v * t_s for v in cfg.limits.joints.max_velocity)
+        self._max_step_change = tuple(a * t_s * t_s for a in cfg.limits.joints.max_acceleration)
         self._timeout_ticks = max(1, round(COMPENSATION_TIMEOUT_S / t_s))
         self._last_feedback_tick: int | None = None
+        # The measured poses of the last TRACKING_WINDOW_S (at least two feedbacks back).
+        feedback_s = config_feedback_divisor(cfg) * t_s
+        self._recent: deque[MeasuredPose] = deque(maxlen=1 + max(2, math.ceil(TRACKING_WINDOW_S / feedback_s)))
 
     def hold(self, setpoint: HeldSetpoint) -> None:
         self.history.hold(setpoint)
@@ -486,6 +550,7 @@ class MeasuredTip:
         pose = MeasuredPose(f, tuple(q), tip, ref, math.dist(tip, ref.tip_mm),
                             self._workspace_margin(*tip))
         self.latest = pose
+        self._recent.append(pose)
         if self.compensation is not None:
             return self._compensation_verdict(tick, tip)
         return self._check(pose)
@@ -517,7 +582,7 @@ class MeasuredTip:
         axis = AXIS_NAMES[j]
         node = self._nodes.get(axis)
         comp = Compensation(self.history.path(), j, node, pose.feedback_tick, self._max_step,
-                            self._timeout_ticks)
+                            self._max_step_change, self._timeout_ticks)
         if comp.on_path(pose.q[j]) is None:
             return MeasuredVerdict(kind, f"{what}; {axis} (node {node}) does not follow, and the "
                                    "commanded path never had it where it stands: quick stop", node, False)
@@ -534,18 +599,42 @@ class MeasuredTip:
         the deviation limit of the measured tip (:func:`path_residual`), and at most a
         quarter of the measured tip's distance from the path itself; the other joints then
         follow the path, only later by their usual lag.  A measured tip on the path lags
-        along it: the drives lag together, and no single one is to blame."""
+        along it: the drives lag together, and no single one is to blame.  Where more than
+        one joint explains it (their tip effects point alike), the one whose measured motion
+        over TRACKING_WINDOW_S missed its setpoints' by far the most (twice any other's, at
+        the tip) is the one; if none does, no single drive is blamed."""
         inv = self.solver.a_inverse(pose.reference.tip_mm)
         if inv is None or pose.tip_mm is None:
             return None
         path = self.history.path()
         on_path = path_residual(path, pose.tip_mm, pose.q, None, inv)
-        rest = [path_residual(path, pose.tip_mm, pose.q, j, inv) for j in range(3)]
-        j = min(range(3), key=rest.__getitem__)
-        if not (rest[j] <= 0.5 * self.deviation_limit_mm and rest[j] <= 0.25 * on_path
-                and on_path > 10.0 * TIP_TOLERANCE_MM):
+        if on_path <= 10.0 * TIP_TOLERANCE_MM:
             return None
-        return j
+        rest = [path_residual(path, pose.tip_mm, pose.q, j, inv) for j in range(3)]
+        explain = [j for j in range(3)
+                   if rest[j] <= 0.5 * self.deviation_limit_mm and rest[j] <= 0.25 * on_path]
+        if len(explain) <= 1:
+            return explain[0] if explain else None
+        miss = self.tracking_miss(inv)
+        if miss is None:
+            return None
+        j = max(explain, key=miss.__getitem__)
+        return j if miss[j] > 2.0 * max(miss[k] for k in range(3) if k != j) else None
+
+    def tracking_miss(self, inv: tuple[Tip, Tip, Tip]) -> list[float] | None:
+        """Per joint q1..q3, how far (mm at the tip, |column j of A^-1| x the joint's miss)
+        its measured motion over the kept window fell short of its setpoints' motion;
+        None before the window has two feedbacks."""
+        if len(self._recent) < 2:
+            return None
+        then, now = self._recent[0], self._recent[-1]
+        out = []
+        for j in range(3):
+            commanded = now.reference.q[j] - then.reference.q[j]
+            measured = now.q[j] - then.q[j]
+            gain = math.sqrt(inv[0][j] ** 2 + inv[1][j] ** 2 + inv[2][j] ** 2)
+            out.append(gain * abs(commanded - measured))
+        return out
 
     # ------------------------------------------------------------------ compensation
     def compensation_setpoint(self, tick: int) -> HeldSetpoint | None:
