@@ -10,6 +10,7 @@ never enables a drive.  The heartbeat is what the caller heard on the bus.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+
 from .configuration import NodePlan, SdoNoAnswer, SdoPort, SdoRefused
 from .constants import (
     ABORT_MEANING,

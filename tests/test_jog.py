@@ -45,7 +45,7 @@ def test_a_joint_jog_moves_that_joint_by_v_times_duration_and_holds_the_others(t
         rows = list(csv.DictReader(open(out / "jog.csv")))
         # the other joints' setpoints never changed; the jogged one never faster than 2 mm/s
         assert {float(r["q1_set"]) for r in rows} == {s["start_q"][0]}
-        steps = [abs(float(b["q2_set"]) - float(a["q2_set"])) for a, b in zip(rows, rows[1:])]
+        steps = [abs(float(b["q2_set"]) - float(a["q2_set"])) for a, b in zip(rows, rows[1:], strict=False)]
         assert max(steps) <= 2.0 * DEFAULT_CFG.timing.setpoint_period_s + 1e-9
         assert (out / "can.log").stat().st_size > 0
         assert "jog: stopped (duration); moved q1 +0, q2 -2.9" in capsys.readouterr().out
