@@ -369,7 +369,8 @@ def _parse_one_pdo(p: Section, key: str, kind: str, number: int, comm: int, od) 
         tpdo_ok, rpdo_ok = _pdo_directions(var)
         if not (tpdo_ok if kind == "TPDO" else rpdo_ok):
             raise p.error(f"{key}[{k}]", item, f"an object the EDS marks mappable into a {kind} "
-                          f"(PDOMapping=1, access '{var.access_type}')")
+                          f"(this one: PDOMapping={int(bool(var.pdo_mappable))}, access "
+                          f"'{var.access_type}')")
         objects.append(PdoObject(index, sub, len(var)))
     bits = sum(o.bits for o in objects)
     if bits > PDO_MAX_BITS:
