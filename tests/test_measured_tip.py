@@ -26,9 +26,11 @@ from athena_hil.core.watchdog import HeldSetpoint, StopKind, Watchdog, WatchdogS
 from athena_hil.core.watchdog.measured import (
     NOT_FOLLOWING,
     TIP_TOLERANCE_MM,
+    Compensation,
     MeasuredTip,
     SingleDriveGuard,
     TipSolver,
+    _braked_step,
     reaction_ticks,
 )
 from athena_hil.drivers.base import AxisFeedback
@@ -383,3 +385,67 @@ def test_a_config_without_the_key_gets_the_default(tmp_path):
     bad = write_config(tmp_path / "bad.yaml", lambda d: d["watchdog"].update(tip_deviation_mm=0))
     with pytest.raises(C.ConfigError, match="watchdog.tip_deviation_mm"):
         C.load_config(bad)
+
+
+# --------------------------------------------------------------------------- the compensating stop
+def test_a_braked_step_keeps_its_limits_and_lands_on_the_goal():
+    """From any step (toward the goal or away from it), the steps stay within max_step,
+    change by at most max_change a tick, and end at rest exactly on the goal."""
+    rng = random.Random(5)
+    for _ in range(300):
+        max_step, max_change = rng.uniform(0.01, 1.0), rng.uniform(1e-4, 0.05)
+        step = rng.uniform(-max_step, max_step)
+        pos, goal = 0.0, rng.uniform(-20.0, 20.0)
+        for _tick in range(20_000):
+            new = _braked_step(goal - pos, step, max_step, max_change)
+            assert abs(new) <= max_step + 1e-12
+            assert abs(new - step) <= max_change * (1 + 1e-9) + 1e-15
+            step, pos = new, pos + new
+            if pos == goal and step == 0.0:
+                break
+        else:
+            raise AssertionError(f"not at rest on the goal {goal} (at {pos}, step {step})")
+
+
+def _path(q_start, q_step, ticks):
+    return [HeldSetpoint(t, tuple(a + t * d for a, d in zip(q_start, q_step, strict=True)),
+                         (0.0, 0.0, float(t))) for t in range(ticks)]
+
+
+def test_the_others_brake_together_then_return_in_step_within_their_limits():
+    """q1 stops; q2..q4 were moving on.  They first come to rest in the same tick, then go
+    back to the path where q1 stands on a straight joint line (the same fraction of the way
+    each tick), their steps within max_velocity x t_s and changing by at most
+    max_acceleration x t_s^2 per tick."""
+    max_step, max_change = (0.5, 0.5, 0.03, 0.06), (0.05, 0.05, 0.001, 0.002)
+    path = _path((10.0, -180.0, 1.10, 0.0), (0.05, 0.2, 0.004, 0.006), 40)
+    comp = Compensation(path, 0, 1, 39, max_step, max_change, 100)
+    q_lagging = path[20].q[0]           # q1 stood still since tick 20
+    held, steps, rest_ticks = path[-1], [], []
+    for tick in range(40, 400):
+        q = comp.step(held, q_lagging)
+        step = [b - a for a, b in zip(held.q, q, strict=True)]
+        steps.append(step)
+        if all(s == 0.0 for s in step[1:]):
+            rest_ticks.append(tick)
+        held = HeldSetpoint(tick, q, held.tip_mm)
+    goal = path[20].q
+    assert held.q == pytest.approx(goal, abs=1e-12)
+    first = [path[-1].q[k] - path[-2].q[k] for k in range(4)]
+    for k in (1, 2, 3):
+        seq = [first[k]] + [s[k] for s in steps]
+        assert max(abs(s) for s in seq) <= max_step[k] + 1e-12
+        assert max(abs(b - a) for a, b in zip(seq[:-1], seq[1:], strict=True)) <= max_change[k] * (1 + 1e-9)
+    # braking: the joints reach rest in the same tick
+    brake = next(i for i, s in enumerate(steps) if all(abs(v) < 1e-15 for v in s[1:]))
+    assert all(abs(steps[brake - 1][k]) > 0 for k in (1, 2, 3))
+    # returning: each tick every joint covers the same fraction of the way still left
+    back = [s for s in steps[brake + 1:] if any(s[1:])]
+    assert back
+    pos = list(path[-1].q)
+    for s in steps[:brake + 1]:
+        pos = [p + d for p, d in zip(pos, s, strict=True)]
+    for s in back:
+        fractions = [s[k] / (goal[k] - pos[k]) for k in (1, 2, 3)]
+        assert max(fractions) - min(fractions) < 1e-9
+        pos = [p + d for p, d in zip(pos, s, strict=True)]
