@@ -1,4 +1,4 @@
-# expect: line 117, column 7 | a flow mapping
+# expect: line 120, column 7 | a flow mapping
 # ATHENA parallel robot for pancreatic MIS: the robot as the bridge sees it.
 #
 # Defaults are the paper's case study (Section 4). Every key carries its
@@ -106,6 +106,9 @@ drives:
   demand_latency_syncs: 1      # following check: target of SYNC k - 1 against feedback of SYNC k
   # identity: {vendor_id: 0x0000009A, product_code: 0x00030924}   # 0x1018 every drive must report
   axes:
+    # Per axis also (docs/bring-up.md): eds (EDS or DCF, relative to this file; default the
+    # simulated drive's drivers/eds/athena_axis.eds), sdo (extra writes), pdo (the PDO layout),
+    # identity, velocity_counts_per_unit and acceleration_counts_per_unit (0x60B1/0x606C, 0x6085).
     # homing: none (absolute encoder) or a CiA 402 method (0x6098) with the position the axis
     # reads at home (offset, 0x607C), speeds and acceleration in axis units; docs/bring-up.md.
     - {name: q1, node_id: 1, counts_per_unit: 1000.0,   sign: 1, offset_counts: 0,    # counts/mm
@@ -116,10 +119,11 @@ drives:
        homing: {method: 37, offset: 1.028, timeout_s: 2.0}}
     - {name: q4, node_id: 4, counts_per_unit: 100000.0, sign: 1, offset_counts: 0, homing: {method: 37, offset: 0.0, timeout_s: 2.0}   # counts/rad
 
-bus:                       # passed to python-can's can.Bus(...)
-  interface: socketcan
-  channel: can0
-  bitrate: 1000000
+bus:                       # every key passed to python-can's can.Bus(...)
+  interface: socketcan       # run/sim-drives/check-config -i; check-config warns of an unknown one
+  channel: can0              # -c; also the channel name in can.log
+  bitrate: 1000000           # -b; the bus-load check uses it
+  # use_python_can_config: true   # interface and channel from ~/.canrc or CAN_INTERFACE/CAN_CHANNEL
 
 simulator:                 # drivers/simulator.py motor model, per axis (mm or rad)
   max_velocity: [100.0, 100.0, 3.0, 6.0]
