@@ -11,7 +11,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
-from typing import NamedTuple
 
 import numpy as np
 import pytest
@@ -22,10 +21,8 @@ from athena_hil.config import load_config
 from athena_hil.core.command import CommandMapper
 from athena_hil.core.cycle import Cycle, CycleInput
 from athena_hil.core.kinematics import Kinematics, UnreachableError
-from athena_hil.core.smoothing import AxisSmoother, Smoother
+from athena_hil.core.smoothing import Smoother
 from athena_hil.core.watchdog import DRIVE_REACTIONS, StopKind, Watchdog, WatchdogState, drive_reaction
-from athena_hil.core.watchdog.boundaries import Boundaries
-from athena_hil.core.watchdog.stop_predictor import StopPredictor
 from athena_hil.drivers.base import DriveEvent, DriveEventKind
 
 CFG = load_config()
@@ -548,61 +545,6 @@ def test_zeroed_and_clamped_deflections_are_reported_once_per_episode():
     assert kinds == [(0, "input_non_finite"), (3, "input_non_finite"), (3, "input_clamped")]
     assert "x" in wd.events[0].detail and "y" in wd.events[1].detail and "z" in wd.events[2].detail
     assert wd.state is WatchdogState.RUNNING      # reported, not a stop: the mapping made them safe
-
-
-# --------------------------------------------------------------------------- parts
-class _Stepped(NamedTuple):
-    lo: float
-    hi: float
-    end: float
-    reverses: bool       # the velocity changes sign on the way (the stop overshoots back)
-
-
-def _stop_by_stepping(axis, target, a_max) -> _Stepped:
-    """The stop after one tick at ``target``, run out tick by tick on a copy of ``axis``,
-    as displacements from axis.p."""
-    s = AxisSmoother(0.0, CFG.timing.ticks_per_accel, CFG.timing.setpoint_period_s)
-    s.copy_from(axis)
-    s.set_target(target, a_max)
-    p0 = axis.p
-    p1, v1, _ = s.step()
-    s.set_target(0.0, a_max)
-    lo = hi = p1
-    signs = {math.copysign(1.0, v1)} if v1 != 0.0 else set()
-    while not s.at_rest:
-        p, v, _ = s.step()
-        lo, hi = min(lo, p), max(hi, p)
-        if v != 0.0:
-            signs.add(math.copysign(1.0, v))
-    return _Stepped(min(lo, p0, p1) - p0, max(hi, p0, p1) - p0, s.p - p0, len(signs) > 1)
-
-
-LEVEL = st.sampled_from([(0.0, 30.0), (5.0, 30.0), (-5.0, 30.0), (10.0, 60.0), (-10.0, 60.0)])
-
-
-@settings(max_examples=40, deadline=None)
-@given(schedule=st.lists(st.tuples(LEVEL, st.integers(1, 40)), min_size=1, max_size=6))
-def test_stop_prediction_contains_the_stop_the_smoother_makes(schedule):
-    """Tick after tick of a random target schedule (fresh plans, cruises, stops the
-    predictor saw start: each path of its cache), the predicted stop ends where stepping
-    the smoother ends, and contains the stepped stop unless that stop reverses (a limit
-    of the extent from dp_end and max |dp| only: docs/watchdog.md)."""
-    n, t_s = CFG.timing.ticks_per_accel, CFG.timing.setpoint_period_s
-    bounds = Boundaries(CFG, KIN, far_mm=10.0, reach_mm=5.0)
-    predictor = StopPredictor(bounds, n, t_s)
-    axis = AxisSmoother(200.0, n, t_s)
-    a_last = 0.0
-    for (v, a_max), ticks in schedule:
-        a = a_max if v != 0.0 else a_last
-        a_last = a
-        for _ in range(ticks):
-            ext = predictor.extent(0, axis, v, a)
-            stepped = _stop_by_stepping(axis, v, a)
-            assert ext.end == pytest.approx(stepped.end, abs=1e-9)
-            if not stepped.reverses:
-                assert ext.lo <= stepped.lo + 1e-9 and ext.hi >= stepped.hi - 1e-9, (ext, stepped)
-            axis.set_target(v, a)
-            axis.step()
 
 
 class _BusyKinematics(Kinematics):

@@ -342,34 +342,30 @@ def _draw_joint(ax, run: RunData, index: int) -> None:
     ax.legend(fontsize=7, loc="best")
 
 
-def _draw_tip_velocity(ax, run: RunData) -> None:
+def _draw_tip_rates(ax, run: RunData, column: str, title: str, unit: str,
+                    limit: float | None, limit_label: str) -> None:
+    """One rate of the tip per axis (``column`` with {axis}), and ±``limit`` dashed."""
     t = run.columns["time_s"]
     for axis in _AXES:
-        ax.plot(t, run.columns[f"v{axis}_mm_s"], label=f"v{axis}")
-    if run.cfg is not None:
-        top = run.cfg.command.staircase.levels[-1]
+        ax.plot(t, run.columns[column.format(axis=axis)], label=column.format(axis=axis).split("_")[0])
+    if limit is not None:
         for sign in (-1, 1):
-            ax.axhline(sign * top, color="grey", linestyle="dashed", linewidth=1.0)
-        ax.plot([], [], color="grey", linestyle="dashed", label=f"top level {top:g} mm/s")
-    ax.set_title("tip velocity")
+            ax.axhline(sign * limit, color="grey", linestyle="dashed", linewidth=1.0)
+        ax.plot([], [], color="grey", linestyle="dashed", label=f"{limit_label} {limit:g} {unit}")
+    ax.set_title(title)
     ax.set_xlabel("time (s)")
-    ax.set_ylabel("mm/s")
+    ax.set_ylabel(unit)
     ax.legend(fontsize=7, loc="best")
+
+
+def _draw_tip_velocity(ax, run: RunData) -> None:
+    top = run.cfg.command.staircase.levels[-1] if run.cfg is not None else None
+    _draw_tip_rates(ax, run, "v{axis}_mm_s", "tip velocity", "mm/s", top, "top level")
 
 
 def _draw_tip_acceleration(ax, run: RunData) -> None:
-    t = run.columns["time_s"]
-    for axis in _AXES:
-        ax.plot(t, run.columns[f"a{axis}_mm_s2"], label=f"a{axis}")
-    if run.cfg is not None:
-        top = max(run.cfg.command.staircase.a_max)
-        for sign in (-1, 1):
-            ax.axhline(sign * top, color="grey", linestyle="dashed", linewidth=1.0)
-        ax.plot([], [], color="grey", linestyle="dashed", label=f"largest a_max {top:g} mm/s^2")
-    ax.set_title("tip acceleration")
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("mm/s^2")
-    ax.legend(fontsize=7, loc="best")
+    top = max(run.cfg.command.staircase.a_max) if run.cfg is not None else None
+    _draw_tip_rates(ax, run, "a{axis}_mm_s2", "tip acceleration", "mm/s^2", top, "largest a_max")
 
 
 def _draw_det(ax, run: RunData) -> None:
