@@ -191,17 +191,17 @@ class Section:
 
 # The drives and the bus live in their own module; their names are re-exported here.
 from athena_hil.drives_config import (  # noqa: E402  (it imports ConfigError and Section above)
-    AXIS_NAMES,
-    HOMING_AT_CURRENT_POSITION,
-    HOMING_METHODS,
-    AxisDrive,
+    AXIS_NAMES,  # noqa: F401
+    HOMING_AT_CURRENT_POSITION,  # noqa: F401
+    HOMING_METHODS,  # noqa: F401
+    AxisDrive,  # noqa: F401
     BusConfig,
-    DriveIdentity,
+    DriveIdentity,  # noqa: F401
     DrivesConfig,
-    HomingConfig,
-    PdoMap,
-    PdoObject,
-    SdoSetting,
+    HomingConfig,  # noqa: F401
+    PdoMap,  # noqa: F401
+    PdoObject,  # noqa: F401
+    SdoSetting,  # noqa: F401
     axis_as_dict,
     bus_warnings,
     parse_bus,

@@ -33,12 +33,12 @@ from athena_hil.drivers.constants import (
     OD_INTERPOLATION_PERIOD,
     OD_MODES_OF_OPERATION,
     OD_MODES_OF_OPERATION_DISPLAY,
+    OD_POSITION_ACTUAL,
     OD_PRODUCER_HEARTBEAT,
     OD_QUICK_STOP_DECELERATION,
     OD_QUICK_STOP_OPTION,
-    OD_SOFTWARE_POSITION_LIMIT,
-    OD_POSITION_ACTUAL,
     OD_RPDO_COMM_ALL,
+    OD_SOFTWARE_POSITION_LIMIT,
     OD_STATUSWORD,
     OD_TARGET_POSITION,
     OD_TPDO_COMM_ALL,
@@ -424,7 +424,8 @@ def check_pdo_layout(sec: Section, key: str, maps: tuple[PdoMap, ...], velocity_
                             f"0x{index:04X} only with drives.{name}: true")
 
 
-def default_pdo_layout(velocity_feedforward: bool, velocity_feedback: bool) -> tuple[tuple[str, int, tuple[int, ...]], ...]:
+def default_pdo_layout(velocity_feedforward: bool,
+                       velocity_feedback: bool) -> tuple[tuple[str, int, tuple[int, ...]], ...]:
     """The layout used without ``pdo:``, as (kind, number, object indices)."""
     layout = [("RPDO", 1, (OD_CONTROLWORD, OD_TARGET_POSITION)),
               ("TPDO", 1, (OD_STATUSWORD, OD_POSITION_ACTUAL))]

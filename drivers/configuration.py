@@ -6,15 +6,17 @@ rules by which it writes it:
 - the plan, computed from the configuration: :func:`node_plan` (a :class:`NodePlan` of
   :class:`PdoSetup` and :class:`SdoWrite` records: PDO mapping, CSP, the interpolation
   period, the following-error window, the quick-stop reaction, the software position
-  limits and the supervision of the master), :func:`sdo_configuration` (every write the
-  plan may make, in order), :func:`interpolation_period_encoding`,
+  limits and the supervision of the master, then the axis's own ``sdo:`` writes),
+  :func:`pdo_setups` (the axis's ``pdo:`` layout or the default one), :func:`cyclic_layout`
+  (where the master puts and finds each cyclic value in those PDOs), :func:`sdo_configuration`
+  (every write the plan may make, in order), :func:`interpolation_period_encoding`,
   :func:`software_limits_counts`;
 - its execution over any :class:`SdoPort`, :func:`configure_device`: read before write
   (an object that holds the wanted value is not written, so a device that makes it
   read-only, as CiA 301 allows for 0x1014, is no error), the bits a device decides kept
   (bit 30 of a TPDO COB-ID), the CiA 301 PDO mapping procedure restarted from
   invalidation when a step of it fails, every PDO the plan does not use invalidated,
-  the identity (0x1018) compared when the configuration names it.
+  the identity (0x1018) compared when the configuration names it (per axis, else for all).
 
 The SDO transport itself (canopen, timeouts, retries) is the master's
 (:mod:`.master`); here it is the :class:`SdoPort` protocol, so there is no CAN.  It
