@@ -214,7 +214,7 @@ class BusConfig:
         return kwargs
 
     @property
-    def describe(self) -> str:
+    def description(self) -> str:
         """e.g. ``socketcan can0 at 1000000 bit/s``."""
         return (f"{self.interface or '(python-can config)'} {self.channel or '(python-can config)'}"
                 f" at {self.bitrate} bit/s")

@@ -368,7 +368,7 @@ def _cmd_sim_drives(args: argparse.Namespace) -> int:
         bus = open_bus(cfg.bus)
     except BusOpenError as exc:
         raise UserError(str(exc)) from None
-    print(f"athena-hil sim-drives: nodes {nodes} on {cfg.bus.describe}; Ctrl-C stops",
+    print(f"athena-hil sim-drives: nodes {nodes} on {cfg.bus.description}; Ctrl-C stops",
           file=sys.stderr)
     stop = threading.Event()
     with _stop_on_sigterm(stop):
@@ -380,7 +380,7 @@ def _cmd_sim_drives(args: argparse.Namespace) -> int:
         except KeyboardInterrupt:
             return 0
         except (can.CanError, OSError, ValueError) as exc:
-            raise UserError(f"the simulator stopped on {cfg.bus.describe}: {exc}") from None
+            raise UserError(f"the simulator stopped on {cfg.bus.description}: {exc}") from None
     print(f"athena-hil sim-drives: {sim.sync_count} SYNCs served", file=sys.stderr)
     return 0
 
@@ -400,11 +400,10 @@ def _stop_on_sigterm(stop: threading.Event):
 
 
 def _check_sim_drives_arguments(args: argparse.Namespace, cfg) -> None:
-    """--duration-s > 0, --bitrate > 0, --initial-q inside the configured joint limits."""
+    """--duration-s > 0, --initial-q inside the configured joint limits (-b/--bitrate is
+    checked by its parser)."""
     if args.duration_s is not None and args.duration_s <= 0:
         raise UserError(f"--duration-s: found {args.duration_s:g}, expected a number of seconds > 0")
-    if args.bitrate is not None and args.bitrate <= 0:
-        raise UserError(f"--bitrate: found {args.bitrate}, expected bit/s > 0")
     if args.initial_q is None:
         return
     keys = ("q1_mm", "q2_mm", "q3_rad", "q4_rad")
