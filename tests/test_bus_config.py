@@ -11,6 +11,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import can
 import pytest
 import yaml
 
@@ -94,6 +95,20 @@ def test_the_example_config_loads_the_second_drive():
     assert cfg.drives.identity == C.DriveIdentity(0x0C1A, 0x2014)
     assert cfg.drives.axes[0].sdo == (C.SdoSetting(0x2010, 0, 140), C.SdoSetting(0x2011, 0, 3500))
     assert [m.label for m in cfg.drives.axes[0].pdo] == ["RPDO1", "TPDO1", "TPDO3"]
+
+
+def test_the_example_config_runs_on_simulated_mdx20_drives(tmp_path):
+    out = tmp_path / "run"
+    assert main(["run", "--sim", "--fast", "--config", str(EXAMPLE), "--duration", "0.3",
+                 "--out", str(out)]) == 0
+    with can.LogReader(str(out / "can.log")) as reader:
+        frames = [(m.arbitration_id, bytes(m.data)) for m in reader]
+    # node 1: the vendor writes (expedited downloads of 0x2010 = 140, 0x2011 = 3500) ...
+    assert (0x601, bytes.fromhex("2b1020008c000000")) in frames
+    assert (0x601, bytes.fromhex("23112000ac0d0000")) in frames
+    # ... and TPDO3 (0x603F error code 0, 0x6061 mode display 8) with every feedback
+    assert frames.count((0x381, bytes.fromhex("000008"))) >= 20
+    assert (0x581, bytes.fromhex("4318100214200000")) in frames     # 0x1018:02 read: the MDX-20
 
 
 # --------------------------------------------------------------------------- sdo:
