@@ -4,8 +4,8 @@ slides along the box floor, and SIGINT/SIGTERM in the start-up window.
 **Sliding along the floor.**  The hand pushes the tip into the floor (z deflection -1) and
 along it, so the tip slides at ``limit_clearance_mm`` above ``box.z_min``; at 1.2 s one drive
 stops following (``rpdo_drop``: it ignores its RPDOs; ``following_error``: its motor stalls).
-Six slide directions, 60 degrees apart in the floor's plane, starting from +y (the case of a
-tip that left the workspace by 6 mm), times q1..q3.  q4 (the instrument's roll) has no row:
+Six slide directions, 60 degrees apart in the floor's plane, starting from +y (the slide of
+docs/safety.md §3.6), times q1..q3.  q4 (the instrument's roll) has no row:
 it does not move the tip, and with the twist channel off it is never commanded to move.
 The row passes when the drives' measured tip (FK of their TPDO1 positions) never leaves the
 workspace (signed distance >= 0 mm; the least distance is the row's ``margin_mm``), the
@@ -52,7 +52,7 @@ def slide_directions() -> list[tuple[float, float]]:
 
 def slide_start(direction: tuple[float, float]) -> tuple[float, float, float]:
     """Where a slide starts: 6 mm before SLIDE_CENTRE_MM against the direction; +y starts at
-    (200, 137), the case of docs/safety.md."""
+    (200, 137), the slide of docs/safety.md §3.6."""
     if direction == (0.0, 1.0):
         return (200.0, 137.0, SLIDE_START_Z_MM)
     back = 6.0
