@@ -31,6 +31,7 @@ from .configuration import SdoNoAnswer, SdoPort, SdoRefused
 from .constants import (
     MODE_CSP,
     OD_CONTROLWORD,
+    OD_ERROR_CODE,
     OD_MODES_OF_OPERATION,
     OD_MODES_OF_OPERATION_DISPLAY,
     OD_POSITION_ACTUAL,
@@ -41,6 +42,7 @@ from .states import (
     CW_BIT_HOMING_START,
     CW_DISABLE_VOLTAGE,
     CW_ENABLE_OPERATION,
+    CW_FAULT_RESET,
     CW_SHUTDOWN,
     CW_SWITCH_ON,
     MODE_HOMING,
@@ -135,15 +137,18 @@ def unhomed_axes(cfg, ports: Sequence[SdoPort]) -> list[str]:
 
 # --------------------------------------------------------------------------- the procedure
 def home_axis(port: SdoPort, scale: AxisScale, homing, *, state_timeout_s: float,
-              stop_requested: Callable[[], bool] = lambda: False,
+              stop_requested: Callable[[], bool] = lambda: False, fault_reset: bool = False,
               clock: Callable[[], float] = time.monotonic) -> HomingResult:
-    """Home one drive (see the module docstring).  Never raises for the drive's own
-    failures: the result says what happened, and the drive ends disabled in CSP."""
+    """Home one drive (see the module docstring); ``fault_reset``: a drive found in FAULT is
+    reset first (controlword bit 7 rising), else it is refused.  Never raises for the
+    drive's own failures: the result says what happened, and the drive ends disabled in CSP."""
     counts = HomingCounts.of(homing, scale)
     started = clock()
     label = f"{scale.axis} (node {scale.node_id})"
     failures = (HomingFailed, SdoRefused, SdoNoAnswer)
     try:
+        if fault_reset:
+            _reset_fault(port, state_timeout_s, clock, label)
         detail, homed = _run(port, counts, homing, state_timeout_s, stop_requested, clock, label), True
     except failures as exc:
         detail, homed = _describe(exc, label), False
@@ -176,9 +181,10 @@ def _run(port: SdoPort, counts: HomingCounts, homing, state_timeout_s: float,
          stop_requested: Callable[[], bool], clock: Callable[[], float], label: str) -> str:
     state = power_state(port.read(OD_STATUSWORD, 0))
     if state in (PowerState.FAULT, PowerState.FAULT_REACTION_ACTIVE):
-        raise HomingFailed(f"{label}: in {describe_statusword(port.read(OD_STATUSWORD, 0))}, expected "
-                           "SWITCH ON DISABLED; `athena-hil run --fault-reset` or the drive's own tool "
-                           "resets it")
+        code = port.read(OD_ERROR_CODE, 0)
+        raise HomingFailed(f"{label}: in {describe_statusword(port.read(OD_STATUSWORD, 0))} (error code "
+                           f"0x603F = 0x{code:04X}), expected SWITCH ON DISABLED; `athena-hil home "
+                           "--fault-reset` resets it")
     _select_mode(port, MODE_HOMING, label)
     port.write(OD_HOMING_METHOD, 0, counts.method)
     port.write(OD_HOME_OFFSET, 0, counts.offset_counts)
@@ -209,6 +215,16 @@ def _run(port: SdoPort, counts: HomingCounts, homing, state_timeout_s: float,
             raise HomingFailed(f"{label}: not attained within timeout_s = {homing.timeout_s:g} s "
                                f"(statusword 0x{sw:04X}); halted and disabled")
         time.sleep(POLL_PERIOD_S)
+
+
+def _reset_fault(port: SdoPort, timeout_s: float, clock: Callable[[], float], label: str) -> None:
+    """A drive in FAULT: controlword 0x00 then 0x80 (the rising edge of bit 7), SWITCH ON
+    DISABLED within ``timeout_s``; any other drive is left as it is."""
+    if power_state(port.read(OD_STATUSWORD, 0)) in (PowerState.FAULT, PowerState.FAULT_REACTION_ACTIVE):
+        _await_state(port, PowerState.FAULT, timeout_s, clock, label, CW_DISABLE_VOLTAGE)
+        port.write(OD_CONTROLWORD, 0, CW_DISABLE_VOLTAGE)
+        port.write(OD_CONTROLWORD, 0, CW_FAULT_RESET)
+        _await_state(port, PowerState.SWITCH_ON_DISABLED, timeout_s, clock, label, CW_FAULT_RESET)
 
 
 def _await_state(port: SdoPort, expected: PowerState, timeout_s: float,

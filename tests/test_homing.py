@@ -5,6 +5,7 @@ in another process."""
 from __future__ import annotations
 
 import contextlib
+import signal
 import subprocess
 import sys
 import time
@@ -15,6 +16,7 @@ import pytest
 from athena_hil import config as config_mod
 from athena_hil.config import HomingConfig
 from athena_hil.drivers.constants import NMT_RESET_NODE
+from athena_hil.drivers.faults import parse_personality
 from athena_hil.drivers.homing import home_axis, is_homed, unhomed_axes
 from athena_hil.drivers.sdosession import SdoSession
 from athena_hil.drivers.states import (
@@ -234,6 +236,37 @@ def test_home_homes_every_axis_that_needs_it_against_sim_drives(tmp_path):
             assert modes[-1] == 8
 
 
+@pytest.mark.slow
+def test_ctrl_c_during_home_halts_and_disables_the_drive(tmp_path):
+    with hil_sim_drives_unhomed(tmp_path, _switch_at_2_mm) as (endpoint, config_path, monitor):
+        proc = subprocess.Popen([sys.executable, "-m", "athena_hil.cli.main", "home", "--config",
+                                 str(config_path)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        # q1 searches its switch 48 mm away at 20 mm/s: interrupt it on the way
+        assert monitor.wait_for(lambda frames: any(f.arbitration_id == 0x601 and f.data[1:3] == b"\x40\x60"
+                                                   and f.data[4] == 0x1F for f in frames), 20.0)
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=30)
+        assert proc.returncode == 130, stderr
+        assert "q1 (node 1) method 21: FAILED" in stdout and "interrupted (Ctrl-C)" in stdout
+        assert "halting and disabling" in stderr
+        downloads = [f.data for f in _frames_of(monitor, 0x601) if f.data[0] & 0xE0 == 0x20]
+        controlwords = [d[4] | d[5] << 8 for d in downloads if d[1:3] == b"\x40\x60"]
+        assert controlwords[-2:] == [0x010F, 0x0000]          # halt, then disable voltage
+        assert not any(f.arbitration_id == 0x602 for f in monitor.frames())   # q2 never started
+
+
+def test_home_refuses_a_drive_in_fault_unless_told_to_reset_it(tmp_path, capsys):
+    personality = parse_personality("power_on_fault:4=0x2310", [1, 2, 3, 4])
+    with sim_on_virtual(tmp_path, personalities=[personality]) as (path, sim):
+        assert cli("home", "--config", str(path), "--axis", "q4") == 4
+        out = capsys.readouterr().out
+        assert "q4 (node 4) method 37: FAILED" in out and "0x603F = 0x2310" in out
+        assert "--fault-reset" in out and not sim.drives[3].homing.homed
+        assert cli("home", "--config", str(path), "--axis", "q4", "--fault-reset") == 0
+        assert sim.drives[3].homing.homed and sim.drives[3].state is PowerState.SWITCH_ON_DISABLED
+
+
 def test_home_axis_with_homing_none_is_refused(tmp_path, capsys):
     def edit(data):
         data["drives"]["axes"][3]["homing"] = "none"
@@ -244,13 +277,14 @@ def test_home_axis_with_homing_none_is_refused(tmp_path, capsys):
 
 
 @contextlib.contextmanager
-def hil_sim_drives_unhomed(tmp_path):
+def hil_sim_drives_unhomed(tmp_path, edit=None):
     """``sim-drives`` in its own process, powered on at the middle of the joint limits (no
-    --initial-q: not homed), on python-can-remote, with a frame monitor."""
+    --initial-q: not homed), on python-can-remote, with a frame monitor; ``edit(data)``
+    changes the config first."""
     with contextlib.ExitStack() as stack:
         server = hil.RemoteCanServer(tmp_path / "can_remote.log")
         stack.callback(server.stop)
-        config_path = hil.write_hil_config(tmp_path / "robot.yaml", server.endpoint)
+        config_path = hil.write_hil_config(tmp_path / "robot.yaml", server.endpoint, edit)
         monitor = hil.FrameMonitor(server.endpoint)
         stack.callback(monitor.stop)
         sim = hil.SimDrives(server.endpoint, config_path, tmp_path / "sim-drives.log")

@@ -45,6 +45,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     _common(p)
     p.add_argument("--axis", choices=AXIS_NAMES, action="append", metavar="NAME",
                    help="only this axis (q1..q4; may be repeated); default every axis that needs it")
+    p.add_argument("--fault-reset", action="store_true",
+                   help="reset a drive found in FAULT before its homing (else it is refused)")
     p.set_defaults(func=lambda a: _guarded(a, _cmd_home))
 
     p = sub.add_parser("jog", help="move one joint (AXIS VELOCITY) or the tip (--tip) slowly in CSP")
@@ -200,7 +202,8 @@ def _cmd_home(args: argparse.Namespace, cfg) -> int:
                 node = cfg.drives.axes[i].node_id
                 _await_node(session, node, cfg)
                 result = home_axis(session.sdo[node], scales[i], cfg.drives.axes[i].homing,
-                                   state_timeout_s=cfg.drives.state_timeout_s, stop_requested=stop)
+                                   state_timeout_s=cfg.drives.state_timeout_s, stop_requested=stop,
+                                   fault_reset=args.fault_reset)
                 print(_home_line(result, i), flush=True)
                 if not result.homed:
                     failed = True

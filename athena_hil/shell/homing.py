@@ -37,6 +37,12 @@ def homing_gate(cfg, args: argparse.Namespace) -> Callable[[Sequence], None] | N
         return None
     home_first = getattr(args, "home", False)
     allow = getattr(args, "allow_unhomed", False)
+    if home_first and getattr(args, "fast", False):
+        from athena_hil.shell.run import RunError
+
+        raise RunError("--home with --fast: a homing moves the drives on their own clock, which a "
+                       "stepped run does not run; home in real time (run --sim --home), or leave "
+                       "--home out (run --sim starts homed)")
 
     def gate(ports: Sequence) -> None:
         if home_first:

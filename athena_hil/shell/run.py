@@ -411,6 +411,7 @@ def _start_drives(args, plan: RunPlan, out: Path):
     from athena_hil.drivers.base import DriveError
 
     cfg = plan.cfg
+    homing = homing_gate(cfg, args)
     if args.sim:
         from athena_hil.drivers.simsystem import start_simulated_system
 
@@ -427,7 +428,7 @@ def _start_drives(args, plan: RunPlan, out: Path):
         except DriveError as exc:
             raise StartRefused(str(exc), "drive") from None
         closer, can_log = drives.close, drives.bus.log
-    drives.before_configure = homing_gate(cfg, args)
+    drives.before_configure = homing
     try:
         drives.configure()
         q_meas = drives.measure(0)
