@@ -400,3 +400,14 @@ def test_the_commanded_tip_after_a_quick_stop_is_the_tip_of_the_held_setpoints(e
     worst = max(math.dist(held_tip, p) for p in fm._tips(emcy_run)[k:])
     assert worst < 1e-6, f"the commanded tip is {worst:.3f} mm from the tip of the held setpoints"
     assert all(float(r["vz_mm_s"]) == 0.0 for r in emcy_run.traj[k + 1:])
+
+
+def test_setpoints_on_the_bus_moving_after_the_quick_stop_fail_a_row_without_feedback():
+    qs_row = 100
+    row = fm.MatrixRow("bus_off@1", "bus_off", "-", standstill_s=(qs_row + 1) * CTX.t_s - 1.0)
+    fm._check_bus_standstill(CTX, row, qs_row, 1.0)
+    assert row.failures == []
+    row.standstill_s += CTX.t_s
+    fm._check_bus_standstill(CTX, row, qs_row, 1.0)
+    assert row.failures == ["the setpoints on the bus still changed 0.020 s after the fault, after the quick "
+                            "stop's cycle (0.010 s)"]

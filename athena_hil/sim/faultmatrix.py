@@ -376,6 +376,7 @@ def check_quick_stop(ctx: Context, run: RunRecord, row: MatrixRow, fault_s: floa
     if not quick_stop_on_bus:
         _check_nothing_after(ctx, run, qs_row, fails)
         row.standstill_s = _bus_standstill_s(ctx, run, fault_s)
+        _check_bus_standstill(ctx, row, qs_row, fault_s)
         row.observed = (f"{detected}; quick stop at {qs_row * ctx.t_s:.2f} s, could not be sent "
                         f"({run.summary['drive_counters']['send_errors']} sends refused); the last "
                         "setpoints on the bus are the held ones")
@@ -408,6 +409,16 @@ def _bus_standstill_s(ctx: Context, run: RunRecord, fault_s: float) -> float | N
     return max(0.0, (ticks[-1] + 1) * ctx.t_s - fault_s)
 
 
+def _check_bus_standstill(ctx: Context, row: MatrixRow, qs_row: int, fault_s: float) -> None:
+    """Without feedback: the setpoints on the bus stand still from the quick stop's cycle on."""
+    latest = (qs_row + 1) * ctx.t_s - fault_s
+    if row.standstill_s is None:
+        row.failures.append("no setpoint on the bus moved: no standstill to measure")
+    elif row.standstill_s > latest + FAULT_TICK_TOLERANCE:
+        row.failures.append(f"the setpoints on the bus still changed {row.standstill_s:.3f} s after the fault, "
+                            f"after the quick stop's cycle ({latest:.3f} s)")
+
+
 def _judge_measured_stop(ctx: Context, run: RunRecord, row: MatrixRow, m: MeasuredStop, qs_row: int,
                          fault_s: float, detected: str, feedback_after: bool) -> None:
     fails = row.failures
@@ -429,6 +440,7 @@ def _judge_measured_stop(ctx: Context, run: RunRecord, row: MatrixRow, m: Measur
         if feedback_after:
             fails.append("no drive feedback after the quick stop")
         row.standstill_s = _bus_standstill_s(ctx, run, fault_s)
+        _check_bus_standstill(ctx, row, qs_row, fault_s)
         row.observed = (f"{detected}; quick stop at {qs_s:.2f} s, targets held on the bus (standstill "
                         f"commanded {_fmt_s(row.standstill_s)} after the fault); no feedback after it "
                         "(the drives' own SYNC/heartbeat-loss reaction stops them)")
