@@ -42,9 +42,9 @@ This module owns the simulated drives (:class:`Cia301Slave`, the communication s
 :class:`SimulatedAxisDrive`, the CiA 402 drive on top of it, :class:`DriveSimulator`,
 :func:`run_simulator`) and the fault-injecting CAN adapter of the master
 (:class:`MasterBusFaults`).  ``canopen.LocalNode`` holds each drive's object dictionary
-(from the EDS) and runs its SDO server protocol.  It shares with the master only
-:mod:`.base`, :mod:`.constants`, :mod:`.states`, :mod:`.units` and :mod:`.faults`; it
-never imports the master (:mod:`.simsystem` wires the two).
+(from the EDS) and runs its SDO server protocol; homing mode is :mod:`.simhoming`.  It
+shares with the master only :mod:`.base`, :mod:`.constants`, :mod:`.states`, :mod:`.units`
+and :mod:`.faults`; it never imports the master (:mod:`.simsystem` wires the two).
 """
 
 from __future__ import annotations

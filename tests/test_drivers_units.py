@@ -385,7 +385,11 @@ def _package_imports(module: str) -> set[str]:
     ("monitor", {"base", "constants", "states", "units"}),
     ("configuration", {"base", "busload", "constants", "units"}),
     # The simulator shares only these with the master, never the master itself.
-    ("simulator", {"base", "constants", "states", "units", "faults"}),
+    ("simulator", {"base", "constants", "states", "units", "faults", "simhoming"}),
+    ("simhoming", {"states"}),
+    ("homing", {"configuration", "constants", "states", "units"}),
+    ("probe", {"configuration", "constants", "states"}),
+    ("sdosession", {"constants", "master", "units"}),
     ("ideal", {"base", "busload", "constants", "faults", "monitor", "states", "units"}),
     ("master", {"base", "busload", "busopen", "buslog", "configuration", "constants", "monitor",
                 "states", "units"}),
