@@ -177,14 +177,23 @@ class ControlLoop:
     def _deliver(self, computed: Computed, sync_tick: int, send_wake: Wake) -> bool:
         """Steps 4 and 5 of a computed cycle, at wake-up ``sync_tick``: its frames, its rows,
         the end-of-run rules.  True when the run ends."""
+        if self.send_policy is SendPolicy.DEADLINE:
+            self._take_in_answers()
         frames_before = self.drives.counters["frames_sent"]
         sent = self._send(computed.result, sync_tick)
         self._record(computed, send_wake, sent, frames_before)
         return self._run_ends(computed.result.tick, computed.result)
 
+    def _take_in_answers(self) -> None:
+        """Under the deadline policy, before the wake-up's SYNC: what the drives sent since the
+        last one (its TPDOs, once it was answered during the cycle) is read now, so it is taken
+        as the answer to the SYNC it answered, not to the one about to go out."""
+        self.drives.feedback()
+
     def _send_start(self, sync_tick: int) -> None:
         """Wake-up 0 under the deadline policy: the start setpoint the drives already hold,
         with its SYNC, on the deadline (no cycle has computed one yet)."""
+        self._take_in_answers()
         try:
             self.drives.write(sync_tick, self.last_q, None)
         except SetpointRefused as exc:     # nothing was sent: the cycle quick-stops
