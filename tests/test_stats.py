@@ -71,7 +71,8 @@ def bus_frames(rows: list[dict]) -> list[tuple[int, int, bool]]:
 def write_run(run: Path, rows: list[dict], *, mode: str = "sim real-time", frames=None,
               summary_changes: dict | None = None) -> Path:
     run.mkdir(parents=True, exist_ok=True)
-    lines = [",".join(HEADER)] + [",".join(str(r[c]) for c in HEADER) for r in rows]
+    header = HEADER + tuple(c for c in ("sync_deadline_ns",) if c in rows[0])
+    lines = [",".join(header)] + [",".join(str(r[c]) for c in header) for r in rows]
     (run / "timing.csv").write_text("\n".join(lines) + "\n")
     summary = {"rate_hz": 1e9 / PERIOD_NS, "setpoint_period_s": PERIOD_NS / 1e9,
                "input_period_s": INPUT_PERIOD_S, "accel_time_s": 0.25, "cycles": len(rows),
@@ -217,6 +218,83 @@ def test_skipped_deadlines_disagreeing_with_the_summary_are_a_warning(tmp_path, 
                                "summary.json counts 3",)
     assert cli.main(["stats", str(run)]) == 0
     assert "warning: " in capsys.readouterr().out
+
+
+# --------------------------------------------------------------------------- send policy deadline
+def deadline_cycles() -> tuple[list[dict], list[int]]:
+    """The synthetic cycles as the deadline policy records them: each row's frames go out at
+    the next wake-up (its sync_deadline_ns), the last row's at one more wake-up; and the
+    wake-up times that sent them."""
+    rows = synthetic_cycles()
+    send_wakes = []
+    for i, r in enumerate(rows):
+        if i + 1 < len(rows):
+            r["sync_deadline_ns"], wake = rows[i + 1]["deadline_ns"], rows[i + 1]["wake_ns"]
+        else:
+            r["sync_deadline_ns"] = r["deadline_ns"] + PERIOD_NS
+            wake = r["sync_deadline_ns"] + 777
+        r["sent_ns"] = wake + 6_000 + i * 10
+        send_wakes.append(wake)
+    return rows, send_wakes
+
+
+def deadline_frames(rows: list[dict], send_wakes: list[int]) -> list[tuple[int, int, bool]]:
+    """Wake-up 0 sends the start setpoint before row 0's compute; every later wake-up the
+    frames of the row before, first thing: four RPDO1 then SYNC, then the TPDO answers."""
+    frames = [(rows[0]["wake_ns"] - k * 10_000_000, 0x080, False) for k in (5, 4, 3)]
+    for wake in [rows[0]["wake_ns"], *send_wakes]:
+        t0 = _ceil_us(wake)
+        frames += [(t0 + j * 1000, 0x201 + j, False) for j in range(4)]
+        frames.append((t0 + 4000, 0x080, False))
+        frames += [(t0 + 6000 + j * 1000, 0x181 + j, False) for j in range(4)]
+    frames += [(rows[-1]["sent_ns"] + k * 10_000_000, 0x080, False) for k in (2, 3)]
+    return frames
+
+
+def test_a_deadline_run_matches_each_cycle_to_the_sync_that_carried_it(tmp_path):
+    rows, send_wakes = deadline_cycles()
+    run = write_run(tmp_path / "dl", rows, frames=deadline_frames(rows, send_wakes))
+    report = analyse_run(run).as_dict()
+    assert report["send_policy"] == "deadline" and report["warnings"] == []
+    assert_record(report["compute_us"], [(r["compute_done_ns"] - r["wake_ns"]) / 1e3 for r in rows])
+    sync_delay = [(r["sent_ns"] - r["sync_deadline_ns"]) / 1e3 for r in rows]
+    assert_record(report["sync_delay_us"], sync_delay)
+    # SYNC jitter: the start setpoint's SYNC and one per row, paired across consecutive deadlines
+    sync_t = [_ceil_us(w) + 4000 for w in [rows[0]["wake_ns"], *send_wakes]]
+    deadlines = [rows[0]["deadline_ns"], *(r["sync_deadline_ns"] for r in rows)]
+    jitter = [(sync_t[i] - sync_t[i - 1] - PERIOD_NS) / 1e3 for i in range(1, len(sync_t))
+              if deadlines[i] - deadlines[i - 1] == PERIOD_NS]
+    assert len(jitter) == N_ROWS - 1
+    assert_record(report["sync_jitter_us"], jitter)
+    assert report["sync_frames_cyclic"] == N_ROWS + 1 and report["sync_pairs_excluded"] == 1
+    assert report["sync_outside_cycle_window"] == 0
+    # input delay: to the first RPDO1 of the next wake-up, the one that carried the setpoint
+    delays = [(_ceil_us(send_wakes[i]) - rows[i]["input_change_ns"]) / 1e6 for i in (5, 15, 20)]
+    assert_record(report["input_delay_ms"], delays)
+    assert report["input_delay_unmatched"] == 0 and "sync_deadline_ns" in report["input_delay_source"]
+    # Note 2: one more t_s, and the deadline-to-SYNC time in place of the compute
+    s = sorted(sync_delay)
+    median_s = (s[14] + s[15]) / 2 / 1e6
+    assert report["note2_estimate_ms"] == pytest.approx(
+        (INPUT_PERIOD_S + 2 * PERIOD_NS / 1e9 + median_s) * 1e3, rel=1e-12)
+    assert "2 t_s" in report["note2_estimate_method"]
+
+
+def test_a_stepped_deadline_run_takes_the_delay_to_sent_ns(tmp_path):
+    rows, _ = deadline_cycles()
+    report = analyse_run(write_run(tmp_path / "fast", rows, mode="sim stepped")).as_dict()
+    assert_record(report["input_delay_ms"],
+                  [(rows[i]["sent_ns"] - rows[i]["input_change_ns"]) / 1e6 for i in (5, 15, 20)])
+    assert report["sync_delay_us"] is None and report["note2_estimate_ms"] is None
+
+
+def test_a_record_mixing_the_send_policies_is_refused(tmp_path):
+    rows, send_wakes = deadline_cycles()
+    rows[7]["sync_deadline_ns"] = rows[7]["deadline_ns"]       # this row sent after its compute
+    run = write_run(tmp_path / "mixed", rows, frames=deadline_frames(rows, send_wakes))
+    with pytest.raises(RunRecordError, match="line 9: expected compute_done_ns <= sync_deadline_ns "
+                                             "<= sent_ns in every row"):
+        analyse_run(run)
 
 
 # --------------------------------------------------------------------------- bad records
