@@ -185,9 +185,10 @@ class ControlLoop:
         return self._run_ends(computed.result.tick, computed.result)
 
     def _take_in_answers(self) -> None:
-        """Under the deadline policy, before the wake-up's SYNC: what the drives sent since the
-        last one (its TPDOs, once it was answered during the cycle) is read now, so it is taken
-        as the answer to the SYNC it answered, not to the one about to go out."""
+        """Before the wake-up's SYNC (deadline policy): the drives' answers to the last SYNC
+        that arrived after the cycle's poll are read now, so each is taken as the answer to the
+        SYNC it answered, not to the one about to go out (the drives stamp a TPDO with the
+        last SYNC sent)."""
         self.drives.feedback()
 
     def _send_start(self, sync_tick: int) -> None:
