@@ -602,8 +602,10 @@ def _bus_records(run_dir: Path, summary: dict, t: TimingRows, changes: list[int]
         warnings.append(f"{run_dir / CAN_LOG_FILE}: no SYNC frame falls within the loop's "
                         "cycles (is monotonic_to_wall_offset_ns right?)")
     elif scalars["sync_outside_cycle_window"]:
+        window = ("compute_done_ns..sent_ns" if t.send_policy == AFTER_COMPUTE
+                  else f"{SYNC_DEADLINE_COLUMN}..sent_ns")
         warnings.append(f"{scalars['sync_outside_cycle_window']} SYNC frames lie outside "
-                        "their cycle's compute_done_ns..sent_ns (clock offset drift?)")
+                        f"their cycle's {window} (clock offset drift?)")
     delays, unmatched = _input_delay(t, changes, rpdo_ns, period_ns)
     delay_source = (f"{CAN_LOG_FILE}: first RPDO1 (0x201..0x27F) frame of the cycle "
                     + ("(at or after compute_done_ns, before the next wake-up)"
