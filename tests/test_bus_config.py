@@ -252,6 +252,8 @@ def test_bus_arguments_override_the_config_and_nothing_else():
 def test_a_bitrate_too_low_for_the_cyclic_traffic_is_refused():
     with pytest.raises(C.ConfigError, match=r"bus.bitrate \(from --bitrate\)"):
         apply_bus_arguments(C.load_config(), _bus_args("-b", "10000"))
+    with pytest.raises(C.ConfigError, match=r"--bitrate: found 0, expected a bitrate > 0 bit/s"):
+        apply_bus_arguments(C.load_config(), _bus_args("-b", "0"))
     with pytest.raises(SystemExit):
         _bus_args("-b", "fast")
 

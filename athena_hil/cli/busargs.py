@@ -19,9 +19,7 @@ def _bitrate(text: str) -> int:
     except ValueError:
         raise argparse.ArgumentTypeError(f"found {text!r}, expected a whole number of bit/s "
                                          "(e.g. 1000000)") from None
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"found {value}, expected a bitrate > 0 bit/s")
-    return value
+    return value        # > 0 is checked by apply_bus_arguments (one line, exit 2)
 
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
@@ -46,6 +44,8 @@ def apply_bus_arguments(cfg: RobotConfig, args: argparse.Namespace) -> RobotConf
     for name in ("interface", "channel"):
         if name in changes and not str(changes[name]).strip():
             raise ConfigError(f"--{name}: found an empty string, expected a python-can {name} name")
+    if "bitrate" in changes and changes["bitrate"] <= 0:
+        raise ConfigError(f"--bitrate: found {changes['bitrate']}, expected a bitrate > 0 bit/s")
     replaced = dataclasses.replace(cfg, bus=dataclasses.replace(cfg.bus, **changes))
     if "bitrate" in changes:
         check_bus_load(replaced, key="bus.bitrate (from --bitrate)")

@@ -400,8 +400,8 @@ def _stop_on_sigterm(stop: threading.Event):
 
 
 def _check_sim_drives_arguments(args: argparse.Namespace, cfg) -> None:
-    """--duration-s > 0, --initial-q inside the configured joint limits (-b/--bitrate is
-    checked by its parser)."""
+    """--duration-s > 0, --initial-q inside the configured joint limits (-b/--bitrate > 0:
+    :func:`.busargs.apply_bus_arguments`)."""
     if args.duration_s is not None and args.duration_s <= 0:
         raise UserError(f"--duration-s: found {args.duration_s:g}, expected a number of seconds > 0")
     if args.initial_q is None:
