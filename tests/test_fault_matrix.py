@@ -46,7 +46,7 @@ REQUIRED_KINDS = {
 }
 
 
-def test_every_hazard_of_the_issue_has_a_row_and_the_subset_is_representative():
+def test_every_hazard_has_a_row_and_the_subset_is_representative():
     kinds = {c.kind for c in CASES}
     assert REQUIRED_KINDS <= kinds, REQUIRED_KINDS - kinds
     assert len(kinds) >= 15
