@@ -265,11 +265,18 @@ def test_a_lag_of_one_drive_names_it_and_stops_the_others_on_the_path():
     q[2] = mt.history.path()[20].q[2]          # q3 stands where it was 4 ticks before
     verdict = mt.observe(f + 1, _feedback(q))
     assert verdict.kind == NOT_FOLLOWING and verdict.node_id == 3 and verdict.compensate
+    where_q3_stands = mt.history.path()[20]
     target = mt.compensation_setpoint(f + 1)
-    # the others go back to the path's setpoint where q3 stands: tick 20's, and its tip
+    # the others go back to the path's setpoint where q3 stands, tick 20's (braking first,
+    # within their limits), and end there, on its tip
     assert target.q[2] == q[2]
-    assert np.allclose(target.q, mt.history.path()[20].q, atol=1e-9)
-    assert math.dist(target.tip_mm, mt.history.path()[20].tip_mm) < 10 * TIP_TOLERANCE_MM
+    assert np.allclose(mt.compensation.target.q, where_q3_stands.q, atol=1e-9)
+    for tick in range(f + 2, f + 400):
+        mt.hold(target)
+        target = mt.compensation_setpoint(tick)
+        assert target.q[2] == q[2]
+    assert np.allclose(target.q, where_q3_stands.q, atol=1e-9)
+    assert math.dist(target.tip_mm, where_q3_stands.tip_mm) < 10 * TIP_TOLERANCE_MM
 
 
 def test_a_lag_of_all_drives_along_the_path_is_no_single_drive():
@@ -407,7 +414,7 @@ def test_a_braked_step_keeps_its_limits_and_lands_on_the_goal():
             raise AssertionError(f"not at rest on the goal {goal} (at {pos}, step {step})")
 
 
-def _path(q_start, q_step, ticks):
+def _straight_path(q_start, q_step, ticks):
     return [HeldSetpoint(t, tuple(a + t * d for a, d in zip(q_start, q_step, strict=True)),
                          (0.0, 0.0, float(t))) for t in range(ticks)]
 
@@ -418,7 +425,7 @@ def test_the_others_brake_together_then_return_in_step_within_their_limits():
     each tick), their steps within max_velocity x t_s and changing by at most
     max_acceleration x t_s^2 per tick."""
     max_step, max_change = (0.5, 0.5, 0.03, 0.06), (0.05, 0.05, 0.001, 0.002)
-    path = _path((10.0, -180.0, 1.10, 0.0), (0.05, 0.2, 0.004, 0.006), 40)
+    path = _straight_path((10.0, -180.0, 1.10, 0.0), (0.05, 0.2, 0.004, 0.006), 40)
     comp = Compensation(path, 0, 1, 39, max_step, max_change, 100)
     q_lagging = path[20].q[0]           # q1 stood still since tick 20
     held, steps, rest_ticks = path[-1], [], []
