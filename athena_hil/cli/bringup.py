@@ -199,6 +199,8 @@ def _cmd_home(args: argparse.Namespace, cfg) -> int:
     try:
         with SdoSession(cfg, bus) as session, stop:
             for i in indices:
+                if stop.requested:
+                    break
                 node = cfg.drives.axes[i].node_id
                 _await_node(session, node, cfg)
                 result = home_axis(session.sdo[node], scales[i], cfg.drives.axes[i].homing,

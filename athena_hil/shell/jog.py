@@ -283,6 +283,8 @@ def jog_main(args: argparse.Namespace, cfg) -> int:
             path = (tip_path(cfg, kin, q0, args.tip) if args.tip is not None
                     else joint_path(cfg, kin, q0, args.axis, args.velocity, args.duration))
             summary.update(jog=path.label, start_q=list(q0))
+            if stop():
+                raise JogRefused("interrupted (Ctrl-C) during the start; nothing moved")
             drives.enable(0)
             print(f"jog: {path.label} (Ctrl-C stops)", flush=True)
             outcome = run_jog(drives, cfg, path, stop)
