@@ -161,7 +161,7 @@ def test_ctrl_c_is_a_controlled_stop(tmp_path):
 
 @pytest.mark.slow
 def test_jog_q1_against_sim_drives_in_another_process(tmp_path):
-    """The done-when check: `jog q1 1.0 --duration 2` moves q1 by about 2 mm (measured, in the
+    """`jog q1 1.0 --duration 2` moves q1 by about 2 mm (measured, in the
     drive's own TPDO1) and stops; q2..q4 do not move."""
     with hil.hil_bench(tmp_path) as bench:
         out = tmp_path / "jog"
