@@ -110,10 +110,13 @@ drives:
   demand_latency_syncs: 1      # following check: target of SYNC k - 1 against feedback of SYNC k
   # identity: {vendor_id: 0x0000009A, product_code: 0x00030924}   # 0x1018 every drive must report
   axes:
-    - {name: q1, node_id: 1, counts_per_unit: 1000.0,   sign: 1, offset_counts: 0}   # counts/mm
-    - {name: q2, node_id: 2, counts_per_unit: 1000.0,   sign: 1, offset_counts: 0}   # counts/mm
-    - {name: q3, node_id: 3, counts_per_unit: 100000.0, sign: 1, offset_counts: 0}   # counts/rad
-    - {name: q4, node_id: 4, counts_per_unit: 100000.0, sign: 1, offset_counts: 0}   # counts/rad
+    - {name: q1, node_id: 1, counts_per_unit: 1000.0,   sign: 1, offset_counts: 0,    # counts/mm
+       homing: {method: 21, offset: 49.0, speed_switch: 20.0, speed_zero: 2.0, acceleration: 200.0, timeout_s: 15.0}}
+    - {name: q2, node_id: 2, counts_per_unit: 1000.0,   sign: 1, offset_counts: 0,    # counts/mm
+       homing: {method: 19, offset: -194.66, speed_switch: 20.0, speed_zero: 2.0, acceleration: 200.0, timeout_s: 15.0}}
+    - {name: q3, node_id: 3, counts_per_unit: 100000.0, sign: 1, offset_counts: 0,    # counts/rad
+       homing: {method: 37, offset: 1.028, timeout_s: 2.0}}
+    - {name: q4, node_id: 4, counts_per_unit: 100000.0, sign: 1, offset_counts: 0, homing: {method: 37, offset: 0.0, timeout_s: 2.0}}   # counts/rad
 
 bus:                       # passed to python-can's can.Bus(...)
   interface: socketcan
@@ -124,3 +127,4 @@ simulator:                 # drivers/simulator.py motor model, per axis (mm or r
   max_velocity: [100.0, 100.0, 3.0, 6.0]
   max_acceleration: [2000.0, 2000.0, 60.0, 120.0]
   bandwidth_hz: 30.0
+  home_switch: [49.0, -194.66, 0.0, 0.0]    # as the default (robot.yaml)
