@@ -204,8 +204,10 @@ def test_a_refused_frame_records_sent_0_and_is_no_lag(tmp_path):
     traj = rows(out / "trajectory.csv")
     s = summary(out)
     refused = [r for r in traj if r["state"] == "RUNNING" and r["sent"] == "0"]
-    assert [int(r["tick"]) for r in refused] == [round(1.0 / T_S) + 1]
-    assert sum(r["sent"] == "1" for r in traj) == s["drive_counters"]["setpoints_sent"]
+    # On the deadline the frames of wake-up 101 (1.01 s, the first refused) carry cycle 100's
+    # setpoint; the drives' count has the start setpoint of wake-up 0 besides the rows'.
+    assert [int(r["tick"]) for r in refused] == [round(1.0 / T_S)]
+    assert sum(r["sent"] == "1" for r in traj) + 1 == s["drive_counters"]["setpoints_sent"]
     assert s["first_fault"]["kind"] == "drive_send_error" and traj[-1]["state"] == "STOPPED"
     assert max(float(r["tip_deviation_mm"]) for r in traj) < WD.tip_deviation_mm
 

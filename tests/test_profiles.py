@@ -94,15 +94,17 @@ def test_low_latency_input_delay_meets_its_goal_where_the_default_does_not(low_l
     assert low["input_changes"] == len(_EVENTS)
     assert low["input_delay_ms"]["p99"] <= goal_ms
     # The same changes with the paper's T_S = 100 ms wait for its next sample; a sample sees
-    # the newest change since the previous one.  Expected delays from the script alone:
+    # the newest change since the previous one, and its setpoint goes out one t_s later when
+    # setpoints are sent on the deadline.  Expected delays from the script alone:
     default_cfg = C.load_config(C.DEFAULT_CONFIG_PATH)
     u, t_s = default_cfg.timing.ticks_per_input, default_cfg.timing.setpoint_period_s
+    late = 1 if default_cfg.loop.send_policy is C.SendPolicy.DEADLINE else 0
     change_ticks = [round(t / t_s) for t, _ in _EVENTS]
     expected = []
     for sample in range(0, round(_DURATION_S / t_s) + 1, u):
         seen = [c for c in change_ticks if sample - u < c <= sample]
         if seen:
-            expected.append((sample - max(seen)) * t_s * 1e3)
+            expected.append((sample + late - max(seen)) * t_s * 1e3)
     report = analyse_run(_run(tmp_path, str(C.DEFAULT_CONFIG_PATH)))
     measured = sorted(report.records["input_delay_ms"].values)
     assert len(measured) == len(expected)

@@ -85,8 +85,9 @@ def cycle_payloads(run: Path, traj: list[dict]) -> list[dict[int, bytes]]:
     for start in range(len(groups) - len(traj) + 1):
         if all(targets(groups[start + k]) == expected[k] for k in range(len(traj))):
             cycle_groups = groups[start:start + len(traj)]
-            # outside the cyclic phase: only the enable and disable hand-shakes
-            assert len(groups) - len(traj) <= 10, (len(groups), len(traj))
+            # outside the cyclic phase: only the enable and disable hand-shakes (and,
+            # when setpoints go out on the deadline, the start setpoint's SYNC at wake-up 0)
+            assert len(groups) - len(traj) <= 11, (len(groups), len(traj))
             return cycle_groups
     raise AssertionError("no run of consecutive SYNCs carries the recorded setpoints of "
                          f"every row ({len(groups)} SYNCs, {len(traj)} rows)")

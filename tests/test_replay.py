@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from athena_hil.cli.main import EXIT_USAGE_ERROR, main
-from athena_hil.shell.records import TrajectoryRow
+from athena_hil.shell.records import TimingRow, TrajectoryRow
 from tests.e2e_helpers import rows, run_sim, summary, write_scenario
 
 # What a run writes before its first cycle (run.py); a killed run keeps only this summary.
@@ -83,7 +83,7 @@ CASES = {
     "killed mid-line": (_killed, None, None),
     "ragged row": (_ragged, f"trajectory.csv: line 101: {len(TrajectoryRow._fields) - 1} values, "
                             f"expected {len(TrajectoryRow._fields)}",
-                   "timing.csv: line 101: 9 values, expected 10"),
+                   f"timing.csv: line 101: {len(TimingRow._fields) - 1} values, expected {len(TimingRow._fields)}"),
     "missing columns": (lambda r: (_drop_column(r / "trajectory.csv", "in_x"),
                                    _drop_column(r / "timing.csv", "wake_ns")),
                         "trajectory.csv: line 1: missing column(s) in_x",

@@ -102,6 +102,7 @@ def test_the_setpoints_sent_are_the_same_sequence_one_period_later(tmp_path, cfg
     sa, sd = summary(runs[SendPolicy.AFTER_COMPUTE]), summary(runs[SendPolicy.DEADLINE])
     for key in ("cycles", "stop_reason", "final_commanded_q", "final_q", "setpoints_sent"):
         assert sa.get(key) == sd.get(key), key
+    assert (sa["send_policy"], sd["send_policy"]) == ("after_compute", "deadline")
 
 
 def test_timing_rows_say_which_deadline_sent_each_setpoint(tmp_path, cfg):

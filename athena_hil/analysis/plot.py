@@ -162,13 +162,15 @@ def _load_events(run_dir: Path, notes: list[str]) -> tuple[EventMark, ...]:
 
 def _load_timing(run_dir: Path, notes: list[str]) -> dict[str, np.ndarray] | None:
     try:
-        _, rows = read_csv_rows(run_dir / "timing.csv", ("tick", "deadline_ns", "wake_ns", "sent_ns"))
-        tick, deadline, wake, sent = (np.array([int(r[c]) for r in rows], dtype=np.int64)
-                                      for c in ("tick", "deadline_ns", "wake_ns", "sent_ns"))
+        columns = ("tick", "deadline_ns", "wake_ns", "compute_done_ns")
+        _, rows = read_csv_rows(run_dir / "timing.csv", columns)
+        tick, deadline, wake, done = (np.array([int(r[c]) for r in rows], dtype=np.int64) for c in columns)
     except (RecorderError, ValueError) as exc:
         notes.append(f"timing not drawn: {exc}")
         return None
-    return {"tick": tick, "wake_latency_us": (wake - deadline) / 1e3, "compute_us": (sent - wake) / 1e3}
+    # The compute is wake-up to compute done under either send policy (on the deadline a
+    # cycle's frames go out at the next wake-up, so its send time is a period later).
+    return {"tick": tick, "wake_latency_us": (wake - deadline) / 1e3, "compute_us": (done - wake) / 1e3}
 
 
 # --------------------------------------------------------------------------- geometry of the limits

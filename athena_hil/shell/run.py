@@ -604,7 +604,7 @@ def _plan_facts(args, plan: RunPlan) -> dict:
     return {"input": plan.inputs.name, "mode": plan.mode, "config": str(plan.cfg.source),
             "rate_hz": t.rate_hz, "setpoint_period_s": t.setpoint_period_s,
             "input_period_s": t.input_period_s, "accel_time_s": t.accel_time_s,
-            "faults": list(args.fault)}
+            "send_policy": plan.cfg.loop.send_policy.value, "faults": list(args.fault)}
 
 
 # --------------------------------------------------------------------------- the end
