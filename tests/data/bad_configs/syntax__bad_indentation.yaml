@@ -72,10 +72,10 @@ watchdog:
 
 loop:
   spin_margin_s: 0.0002    # sleep until deadline - margin, then spin
-  send_policy: deadline    # deadline | after_compute. The loop sends each cycle's RPDOs and SYNC
-                           # when its compute is done under both (SYNC jitter = compute spread);
-                           # sending at the wake-up is not built yet. The watchdog's reaction-time
-                           # budget counts the deadline policy's extra period either way.
+  send_policy: deadline    # deadline: each wake-up first sends the RPDOs and SYNC the cycle before
+                           # computed, then computes (SYNC jitter = wake-up jitter; one t_s more
+                           # latency, counted in stats, the following checks and the watchdog's
+                           # reaction time). after_compute: send when the compute is done.
   realtime:                # docs/performance.md section 6: what each setting and priority is for
     enabled: auto          # auto: try all, one stderr line if not permitted; true: each failure
                            # is a problem in summary.json; false: try none
