@@ -55,14 +55,20 @@ def test_foreign_and_truncated_files_give_clear_errors(tmp_path):
 
 def test_sigkilled_run_keeps_rows_up_to_its_last_moments(tmp_path):
     """A child records a row every 1 ms with its clock; SIGKILL it; the file must reach
-    to within 100 ms of the kill (the issue's bound), and every row must be whole."""
+    to within 100 ms of the kill, and every row must be whole.  The child says it is ready
+    once its writer process has the file open (on a loaded machine starting that process
+    takes a while), so the kill always hits a running recording."""
     run = tmp_path / "run"
     child = textwrap.dedent(f"""
-        import time, sys
+        import os, time, sys
         from athena_hil.shell.recorder import Recorder, StreamSpec, prepare_run_dir
         rec = Recorder(prepare_run_dir({str(run)!r}), [StreamSpec("t.csv", ("tick", "t_ns"))])
+        rec.record(0, (0, time.monotonic_ns()))
+        give_up = time.monotonic() + 30
+        while not os.path.exists({str(run / "t.csv")!r}) and time.monotonic() < give_up:
+            time.sleep(0.01)
         print("ready", flush=True)
-        k = 0
+        k = 1
         while True:
             rec.record(0, (k, time.monotonic_ns()))
             k += 1
