@@ -45,33 +45,47 @@ def sim_end_tip(tmp_path_factory):
     return done["final_commanded_tip_mm"], done["final_tip_mm"]
 
 
-def _last_controlwords(bench) -> dict[int, int]:
+def _last_controlwords(frames) -> dict[int, int]:
     words = {}
-    for f in bench.monitor.frames():
+    for f in frames:
         if 0x200 < f.arbitration_id <= 0x200 + max(NODES) and len(f.data) == 6:
             words[f.arbitration_id - 0x200] = struct.unpack_from("<H", f.data)[0]
     return words
 
 
-def _last_states(bench) -> dict[int, object]:
+def _last_states(frames) -> dict[int, object]:
     states = {}
-    for f in bench.monitor.frames():
+    for f in frames:
         if 0x180 < f.arbitration_id <= 0x180 + max(NODES) and len(f.data) == 6:
             states[f.arbitration_id - 0x180] = power_state(struct.unpack_from("<H", f.data)[0])
     return states
 
 
+def _nmt_stopped(frames) -> set[int]:
+    return {f.data[1] for f in frames if f.arbitration_id == 0 and f.data[:1] == b"\x02"}
+
+
+#: The monitor is another client of the remote bus: on a loaded machine the frames the master
+#: saw before its exit can reach the monitor a little later.  Its view is awaited, bounded.
+MONITOR_SETTLE_S = 3.0
+
+
 def _assert_every_drive_disabled(bench, touched: bool = True) -> None:
     """Every drive's last statusword on the bus is a disabled state; the drives that were sent
     controlwords got a disable last; every drive got NMT stop."""
-    states = _last_states(bench)
+    def settled(frames) -> bool:
+        states = _last_states(frames)
+        return (all(states.get(n) in DISABLED_STATES for n in NODES)
+                and _nmt_stopped(frames) == set(NODES))
+    bench.monitor.wait_for(settled, MONITOR_SETTLE_S)
+    frames = bench.monitor.frames()
+    states = _last_states(frames)
     assert all(states.get(n) in DISABLED_STATES for n in NODES), (states, bench.diagnostics())
-    words = _last_controlwords(bench)
+    words = _last_controlwords(frames)
     if touched:
         assert set(words) == set(NODES), words
     assert all(w in (0x00, 0x06) for w in words.values()), (words, bench.diagnostics())
-    stops = {f.data[1] for f in bench.monitor.frames() if f.arbitration_id == 0 and f.data[:1] == b"\x02"}
-    assert stops == set(NODES), bench.diagnostics()
+    assert _nmt_stopped(frames) == set(NODES), bench.diagnostics()
 
 
 def _no_heartbeat_emcy_after(bench, result) -> None:
@@ -163,7 +177,7 @@ def test_a_fault_at_power_on_is_refused_naming_node_and_error_code(tmp_path):
     with hil_bench(tmp_path, sim_args=["--personality", "power_on_fault:2=0x3220"]) as bench:
         _refuses(bench, says=("node 2 (q2): in FAULT", "0x603F = 0x3220", "0x1001", "--fault-reset"),
                  touched=True)
-        assert 0x0F not in {w for w in _last_controlwords(bench).values()}
+        assert 0x0F not in {w for w in _last_controlwords(bench.monitor.frames()).values()}
 
 
 def test_a_fault_at_power_on_is_reset_with_fault_reset(tmp_path, sim_end_tip):
