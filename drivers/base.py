@@ -25,7 +25,7 @@ from __future__ import annotations
 import abc
 import enum
 from dataclasses import dataclass
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 
 # --------------------------------------------------------------------------- events
@@ -53,9 +53,9 @@ class DriveEvent:
     emcy_code: int | None = None
 
 
-@dataclass(frozen=True, slots=True)
-class AxisFeedback:
-    """The latest feedback of one axis."""
+class AxisFeedback(NamedTuple):
+    """The latest feedback of one axis (built for every axis every cycle: a NamedTuple, which
+    is built in about half the time of a frozen dataclass)."""
     axis: str
     node_id: int
     position: float             # axis units: mm (q1, q2) or rad (q3, q4)
@@ -109,8 +109,15 @@ class Drives(abc.ABC):
         :class:`SetpointRefused` is raised."""
 
     @abc.abstractmethod
-    def feedback(self) -> tuple[AxisFeedback, ...]:
-        """The latest feedback per axis (received frames are processed first)."""
+    def feedback(self, extra_age_ticks: int = 0) -> tuple[AxisFeedback, ...]:
+        """The latest feedback per axis (received frames are processed first), each axis's
+        ``age_ticks`` counted ``extra_age_ticks`` more (the cycles of setpoints by which the
+        caller's SYNC lags its setpoint)."""
+
+    @abc.abstractmethod
+    def receive(self) -> None:
+        """Take in the frames received so far (feedback, events), without building the
+        feedback records."""
 
     @abc.abstractmethod
     def poll_events(self, tick: int) -> list[DriveEvent]:

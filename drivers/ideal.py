@@ -126,8 +126,11 @@ class IdealDrives(Drives):
             if not self.silent_heartbeat[i] and tick % self.heartbeat_every == 0:
                 self.monitor.on_heartbeat(i, tick, NMT_OPERATIONAL)
 
-    def feedback(self) -> tuple[AxisFeedback, ...]:
-        return self.monitor.feedback(self._now)
+    def feedback(self, extra_age_ticks: int = 0) -> tuple[AxisFeedback, ...]:
+        return self.monitor.feedback(self._now, extra_age_ticks)
+
+    def receive(self) -> None:
+        """Nothing to take in: the ideal drives report as they are stepped."""
 
     def poll_events(self, tick: int) -> list[DriveEvent]:
         self._now = max(self._now, tick)

@@ -995,9 +995,12 @@ class CiA402Drives(_BringUp, _Stops, Drives):
         if self.peer is not None:
             self.peer.service(tick)
 
-    def feedback(self) -> tuple[AxisFeedback, ...]:
+    def feedback(self, extra_age_ticks: int = 0) -> tuple[AxisFeedback, ...]:
         self._process()
-        return self.monitor.feedback(self._now)
+        return self.monitor.feedback(self._now, extra_age_ticks)
+
+    def receive(self) -> None:
+        self._process()
 
     def poll_events(self, tick: int) -> list[DriveEvent]:
         self._now = max(self._now, tick)

@@ -207,12 +207,13 @@ class DriveMonitor:
                            f"no heartbeat for {tick - a.heartbeat_tick} ticks "
                            f"(limit {self.heartbeat_limit_ticks:g} = 1.5 x producer time)")
 
-    def feedback(self, now_tick: int) -> tuple[AxisFeedback, ...]:
+    def feedback(self, now_tick: int, extra_age_ticks: int = 0) -> tuple[AxisFeedback, ...]:
+        """Every axis's latest feedback at ``now_tick``, its age counted ``extra_age_ticks`` more."""
         out = []
         for a in self.axes:
             sw = a.statusword
             age = now_tick - a.feedback_tick if a.feedback_tick is not None else now_tick
             out.append(AxisFeedback(a.scale.axis, a.scale.node_id, a.position, a.velocity, sw,
-                                    bool(sw & SW_FAULT),
-                                    power_state(sw) is PowerState.OPERATION_ENABLED, max(0, age)))
+                                    bool(sw & SW_FAULT), power_state(sw) is PowerState.OPERATION_ENABLED,
+                                    max(0, age) + extra_age_ticks))
         return tuple(out)

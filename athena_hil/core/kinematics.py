@@ -579,6 +579,22 @@ class Kinematics:
             raise self._non_finite((x_mm, y_mm, z_mm), (vx, vy, vz), (ax, ay, az))
         return JointState(s.q1, s.q2, s.q3, dq1, dq2, dq3, ddq1, ddq2, ddq3, det, det * p.row3_mm)
 
+    def a_rows(self, x_mm: float, y_mm: float, z_mm: float) -> tuple[tuple[float, float, float], ...]:
+        """The rows of A (Qdot = -A Xdot; rows q1, q2, q3, columns x, y, z) at one tip, plain
+        floats: the same values as :meth:`jacobian`, from one pass of the closed form and the
+        first-order jet along each axis.  Raises like :meth:`joint_state`."""
+        p = self._p
+        s = self._pose(x_mm, y_mm, z_mm)
+        if s is None:
+            raise self._unreachable((x_mm, y_mm, z_mm))
+        cx = _jet(p, s, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        cy = _jet(p, s, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0)
+        cz = _jet(p, s, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
+        rows = tuple((-cx[i], -cy[i], -cz[i]) for i in range(3))
+        if not math.isfinite(sum(rows[0]) + sum(rows[1]) + sum(rows[2])):
+            raise self._non_finite((x_mm, y_mm, z_mm), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        return rows
+
     def point_state(self, x_mm: float, y_mm: float, z_mm: float) -> PointState:
         """Q, det(A) normalised and the margins of one reachable tip, from one pass of the
         closed form (the watchdog's point checks: no jet, margins without a second pass).

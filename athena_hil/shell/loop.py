@@ -36,7 +36,7 @@ from athena_hil.config import RobotConfig, SendPolicy
 from athena_hil.core.cycle import Cycle, CycleInput, CycleResult, StageProbe
 from athena_hil.core.kinematics import Kinematics
 from athena_hil.core.watchdog import StopKind, WatchdogEvent, WatchdogState
-from athena_hil.drivers.base import AxisFeedback, SetpointRefused
+from athena_hil.drivers.base import SetpointRefused
 from athena_hil.inputs.sources import InputSample, InputSource
 from athena_hil.shell.recorder import Recorder
 from athena_hil.shell.records import EVENTS_STREAM, TIMING_STREAM, TRAJECTORY_STREAM, EventRow, TimingRow, TrajectoryRow
@@ -189,7 +189,7 @@ class ControlLoop:
         that arrived after the cycle's poll are read now, so each is taken as the answer to the
         SYNC it answered, not to the one about to go out (the drives stamp a TPDO with the
         last SYNC sent)."""
-        self.drives.feedback()
+        self.drives.receive()
 
     def _send_start(self, sync_tick: int) -> None:
         """Wake-up 0 under the deadline policy: the start setpoint the drives already hold,
@@ -215,9 +215,10 @@ class ControlLoop:
         if self.recorder.error is not None:
             reason = f"recorder failed: {self.recorder.error}"
         drive_events = self.drives.poll_events(k)
-        feedback = self.drives.feedback()
-        if self.send_policy is SendPolicy.DEADLINE:
-            feedback = _aged_one_cycle(feedback)
+        # Under the deadline policy the SYNC of wake-up k carries the setpoint of cycle k - 1,
+        # so feedback that answered it is one cycle of setpoints older than its SYNC; the
+        # cycle compares it with that setpoint (drives.demand_latency_syncs before it).
+        feedback = self.drives.feedback(1 if self.send_policy is SendPolicy.DEADLINE else 0)
         if self.probe is not None:
             self.probe("poll")
         s = self._sample
@@ -345,12 +346,3 @@ class ControlLoop:
             self.drives.disable()
         except Exception as exc:  # the run must still end and flush its files
             print(f"athena-hil: disabling the drives failed: {exc}", file=sys.stderr)
-
-
-def _aged_one_cycle(feedback: Sequence[AxisFeedback]) -> tuple[AxisFeedback, ...]:
-    """The drives' feedback with its age counted in cycles of setpoints, under the deadline
-    policy: the SYNC of wake-up k carries the setpoint of cycle k - 1, so feedback that
-    answered it is one cycle older than its SYNC.  The cycle compares it with that setpoint
-    (drives.demand_latency_syncs before it)."""
-    return tuple(AxisFeedback(fb.axis, fb.node_id, fb.position, fb.velocity, fb.statusword, fb.fault,
-                              fb.operation_enabled, fb.age_ticks + 1) for fb in feedback)

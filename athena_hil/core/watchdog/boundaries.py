@@ -82,6 +82,7 @@ class Boundaries:
         n = len(names)
         self.m = [0.0] * n
         self.mx = [0.0] * n
+        self._stepped = ([0.0] * n, [0.0] * n, [0.0] * n)   # the margins one FD step along x, y, z
         self.g = [[0.0, 0.0, 0.0] for _ in range(n)]
         self.gn = [0.0] * n
         self.n = [NO_DIRECTION] * n
@@ -160,25 +161,29 @@ class Boundaries:
     def _refresh_gradients(self, x: float, y: float, z: float) -> None:
         """Forward differences of every margin at the tip (3 IKM + margin evaluations), the
         inward normals and the distances at which each boundary starts to count."""
-        m, mx, g_all, h = self.m, self.mx, self.g, _FD_STEP_MM
+        m, h = self.m, _FD_STEP_MM
+        sign = [1.0, 1.0, 1.0]         # the direction of each axis's step
         for k in range(3):
             step = [x, y, z]
             step[k] += h
             try:
                 ps = self.kin.point_state(step[0], step[1], step[2])
-                sgn = 1.0
             except UnreachableError:    # within a micrometre of a boundary: step the other way
                 step[k] -= 2.0 * h
                 ps = self.kin.point_state(step[0], step[1], step[2])
-                sgn = -1.0
-            self.margins_into(mx, step[0], step[1], step[2], ps, ps.margins)
-            for j in range(len(m)):
-                g_all[j][k] = sgn * (mx[j] - m[j]) / h
-        for j, g in enumerate(g_all):
-            gn = self.gn[j] = math.sqrt(g[0] * g[0] + g[1] * g[1] + g[2] * g[2])
-            # The inward normal, used by every check until the next refresh; a boundary without
-            # a gradient has no direction (only its exact margin checks it).
-            self.n[j] = (g[0] / gn, g[1] / gn, g[2] / gn) if gn > 0.0 else NO_DIRECTION
+                sign[k] = -1.0
+            self.margins_into(self._stepped[k], step[0], step[1], step[2], ps, ps.margins)
+        (mx, my, mz), (sx, sy, sz) = self._stepped, sign
+        # One pass over the boundaries: the gradient, its length and the inward normal, used
+        # by every check until the next refresh; a boundary without a gradient has no
+        # direction (only its exact margin checks it).
+        for j, g in enumerate(self.g):
+            mj = m[j]
+            gx = g[0] = sx * (mx[j] - mj) / h
+            gy = g[1] = sy * (my[j] - mj) / h
+            gz = g[2] = sz * (mz[j] - mj) / h
+            gn = self.gn[j] = math.sqrt(gx * gx + gy * gy + gz * gz)
+            self.n[j] = (gx / gn, gy / gn, gz / gn) if gn > 0.0 else NO_DIRECTION
         self.gradient_tip = (x, y, z)
         # Where scaling starts: the comfort zone; for det(A) its warning band as a tip distance.
         far = self.far

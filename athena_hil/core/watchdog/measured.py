@@ -129,14 +129,9 @@ class TipSolver:
     def _matrices(self, tip: Tip):
         """(rows of A, rows of A^-1) at ``tip``: (None, None) out of reach, A^-1 None if singular."""
         try:
-            # Column j of A is -(dq) of the tip moving along e_j (the exact jet of the IKM).
-            cols = []
-            for e in ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)):
-                js = self.kin.joint_state(tip[0], tip[1], tip[2], *e, 0.0, 0.0, 0.0)
-                cols.append((-js.dq1_mm_s, -js.dq2_mm_s, -js.dq3_rad_s))
+            a = self.kin.a_rows(tip[0], tip[1], tip[2])
         except (UnreachableError, ValueError):
             return None, None
-        a = tuple((cols[0][i], cols[1][i], cols[2][i]) for i in range(3))
         return a, _inverse3(a)
 
     def solve(self, q: Sequence[float], start_tip: Tip, start_q: Sequence[float] | None = None) -> Tip:
