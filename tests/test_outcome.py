@@ -122,6 +122,12 @@ def test_a_refused_start():
     assert "refused (drive)" in o.describe() and "exit 5" in o.describe()
 
 
+def test_an_interrupted_start_is_an_operator_stop_of_the_start_with_exit_130():
+    o = oc.interrupted_start()
+    assert (o.outcome, o.category, o.exit_code, o.first_fault) == ("operator_stop", "start", 130, None)
+    assert o.with_disable_unconfirmed("node 2 (q2): no disabled state").exit_code == oc.EXIT_FAULT_STOP
+
+
 def test_describe_names_the_first_fault_and_its_node():
     o = oc.classify(_result(WatchdogEvent(101, "drive_emcy", "EMCY 0x2310", 2)))
     assert o.describe() == "fault_stop (drive); first fault drive_emcy node 2 at tick 101: EMCY 0x2310; exit 4"

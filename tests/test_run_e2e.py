@@ -17,7 +17,7 @@ from athena_hil import config as C
 from athena_hil.cli.main import main
 from athena_hil.core.kinematics import Kinematics
 from athena_hil.drivers.units import axis_scales
-from athena_hil.shell.outcome import EXIT_FAULT_STOP, EXIT_REFUSED, EXIT_USAGE_ERROR
+from athena_hil.shell.outcome import EXIT_FAULT_STOP, EXIT_INTERRUPTED, EXIT_REFUSED, EXIT_USAGE_ERROR
 from athena_hil.shell.records import TRAJECTORY
 from athena_hil.sim.faultmatrix import singularity_approach
 from tests.e2e_helpers import (
@@ -160,6 +160,32 @@ def test_start_pose_outside_the_limits_is_refused_with_pose_and_limit(tmp_path, 
     assert s["outcome"] == "refused" and s["stop_category"] == "pose" and s["exit_code"] == EXIT_REFUSED
     assert "box.x_max" in s["refused"] and s["first_fault"] is None
     assert not (out / "trajectory.csv").exists()
+
+
+def test_a_start_interrupted_after_the_enable_leaves_an_ended_summary(tmp_path, monkeypatch, capsys):
+    """SIGINT as the enable completes (raised where the signal handler raises it during the
+    start; the fault matrix sends the real signal to a child run): exit 130, and the start's
+    summary.json is replaced by an ended one that says so and that stats recognises."""
+    from athena_hil.shell import run as run_mod
+
+    enable = run_mod.enable_drives
+
+    def enable_then_interrupt(*args, **kwargs):
+        enable(*args, **kwargs)
+        raise KeyboardInterrupt("SIGINT during the start")
+
+    monkeypatch.setattr(run_mod, "enable_drives", enable_then_interrupt)
+    out = tmp_path / "run"
+    assert run_sim(out) == EXIT_INTERRUPTED
+    s = summary(out)
+    assert (s["ended"], s["outcome"], s["stop_category"], s["exit_code"]) == (
+        True, "operator_stop", "start", EXIT_INTERRUPTED)
+    assert s["interrupted"] == "SIGINT during the start" and s["first_fault"] is None
+    assert s["drives_stop"]["all_confirmed"], s["drives_stop"]
+    assert s["start_q"] and s["rate_hz"]        # the start's own facts are kept
+    capsys.readouterr()
+    assert main(["stats", str(out)]) == EXIT_USAGE_ERROR
+    assert "start was interrupted (SIGINT during the start)" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("deflection,name", [

@@ -228,6 +228,9 @@ def load_summary(path: Path) -> dict:
     if summary.get("outcome") == "refused":     # athena_hil.shell.outcome.REFUSED
         raise RunRecordError(f"{path}: the run's start was refused, it ran no cycle to analyse: "
                              f"{summary.get('refused', 'no reason recorded')}")
+    if summary.get("stop_category") == "start":   # athena_hil.shell.outcome.interrupted_start
+        raise RunRecordError(f"{path}: the run's start was interrupted "
+                             f"({summary.get('interrupted', 'by a signal')}), it ran no cycle to analyse")
     # A run writes a summary with "ended": false before its first cycle and replaces it
     # when it ends; a killed run keeps the first one, without the counts of the end.
     ended = summary.get("ended", True) is not False

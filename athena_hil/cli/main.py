@@ -89,7 +89,9 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
                        description="Run the control loop. With --sim: the in-process drive "
                                    "simulator and, by default, the paper-table1 scenario.",
                        epilog=_exit_status_table(
-                           (*RUN_EXIT_CODES, (EXIT_INTERRUPTED, "interrupted by Ctrl-C before the loop began")),
+                           (*RUN_EXIT_CODES, (EXIT_INTERRUPTED, "interrupted by Ctrl-C or SIGTERM before the "
+                                                                "loop began, every enabled drive confirmed "
+                                                                "disabled")),
                            "summary.json says how the run ended: outcome (completed, operator_stop, "
                            "fault_stop, refused), stop_category and first_fault."),
                        formatter_class=argparse.RawDescriptionHelpFormatter)

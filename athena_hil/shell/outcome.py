@@ -74,7 +74,8 @@ class Outcome:
     """How a run ended (the summary.json keys of :meth:`as_json`) and its exit status."""
     outcome: str                   # completed / operator_stop / fault_stop / refused
     category: str                  # scenario / operator / drive / bus / input / watchdog /
-                                   # overruns / recorder / loop; for refused: what refused
+                                   # overruns / recorder / loop; start: a start interrupted;
+                                   # for refused: what refused
     first_fault: FirstFault | None
     record_complete: bool
     exit_code: int
@@ -90,8 +91,10 @@ class Outcome:
 
     def with_disable_unconfirmed(self, detail: str) -> "Outcome":
         """The same end with a drive that could not be confirmed disabled (``detail`` names
-        it and what the master did): exit 4 unless the run already exits with a fault."""
-        code = EXIT_FAULT_STOP if self.exit_code in (EXIT_OK, EXIT_RECORDER_FAILURE) else self.exit_code
+        it and what the master did): exit 4 unless the run already exits with a fault (also
+        for a start interrupted by a signal: a drive left enabled says more than the signal)."""
+        code = (EXIT_FAULT_STOP if self.exit_code in (EXIT_OK, EXIT_RECORDER_FAILURE, EXIT_INTERRUPTED)
+                else self.exit_code)
         return dataclasses.replace(self, drives_disabled=False, disable_unconfirmed=detail,
                                    exit_code=code)
 
@@ -157,6 +160,12 @@ def classify(result, *, record_complete: bool = True) -> Outcome:
     if stop.kind == "stop_requested" and stop.detail == SCENARIO_COMPLETE:
         return Outcome(COMPLETED, "scenario", None, record_complete, code)
     return Outcome(OPERATOR_STOP, "operator", None, record_complete, code)
+
+
+def interrupted_start() -> Outcome:
+    """The outcome of a start that SIGINT or SIGTERM interrupted before the loop's first
+    cycle: an operator stop of category ``start`` (the drives disabled on the way out)."""
+    return Outcome(OPERATOR_STOP, "start", None, True, EXIT_INTERRUPTED)
 
 
 def refused(category: str) -> Outcome:

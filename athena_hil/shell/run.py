@@ -501,6 +501,31 @@ def _leave_refused(out: Path, args, plan: RunPlan, exc: StartRefused) -> StartRe
                         exc.category)
 
 
+def _leave_interrupted(out: Path, args, plan: RunPlan, exc: KeyboardInterrupt,
+                      started: "StartedRun | None") -> int:
+    """The run directory after a start interrupted by SIGINT/SIGTERM: removed if the start
+    wrote nothing, else its summary.json is the start's, ended, with the outcome and the
+    drives' stop report (where the drives were started); returns the exit status."""
+    outcome = outcome_mod.interrupted_start()
+    stop = None if started is None else getattr(started.drives, "stop_report", None)
+    if stop is not None and not stop.all_confirmed:
+        outcome = outcome.with_disable_unconfirmed(stop.describe())
+    if _remove_if_empty(out):
+        return outcome.exit_code
+    try:
+        facts = json.loads((out / SUMMARY_FILE).read_text())
+    except (OSError, ValueError):
+        facts = {}
+    summary = {**facts, **_plan_facts(args, plan), **outcome.as_json(), "ended": True,
+               "interrupted": str(exc) or "interrupted during the start",
+               "drives_stop": None if stop is None else stop.as_json()}
+    try:
+        write_summary(out, summary)
+    except OSError:
+        return outcome.with_record_incomplete().exit_code
+    return outcome.exit_code
+
+
 # --------------------------------------------------------------------------- the loop
 @dataclasses.dataclass(frozen=True, slots=True)
 class EndedRun:
@@ -527,11 +552,19 @@ def run_main(args: argparse.Namespace) -> int:
     # From before the first enable command: a signal during the start interrupts it (the
     # drives end disabled on the way out, exit 130); in the loop it is a stop request.
     with _Signals() as signals:
+        started = None
         try:
             started = start_run(args, plan, out)
             ended = _run_loop(args, plan, started, out, signals)
         except StartRefused as exc:
             raise _leave_refused(out, args, plan, exc) from None
+        except KeyboardInterrupt as exc:
+            code = _leave_interrupted(out, args, plan, exc, started)
+            if code == outcome_mod.EXIT_INTERRUPTED:
+                raise
+            print(f"athena-hil run: interrupted during the start ({exc}), and a drive was not "
+                  f"confirmed disabled: see {out / SUMMARY_FILE}", file=sys.stderr)
+            return code
         except BaseException:
             _remove_if_empty(out)
             raise

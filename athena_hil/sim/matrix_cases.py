@@ -17,6 +17,8 @@ inside the child run after its handlers are installed, either with the drives co
 not enabled, or with the enable complete and the loop not yet started.  Expected: the start
 is interrupted (exit 130, "interrupted by Ctrl-C before a run's loop began"), and on the bus
 every drive that was enabled was disabled and confirmed by statusword, with no enable after.
+The run's summary.json says so: ended, ``operator_stop`` of category ``start``, exit 130, and
+(after the enable) every drive confirmed disabled.
 """
 
 from __future__ import annotations
@@ -139,6 +141,7 @@ def startup_signal_case(sig: str, point: str) -> fm.Case:
             row.failures.append("a traceback on stderr")
         if rec.traj:
             row.failures.append(f"{len(rec.traj)} cycles recorded: the loop ran")
+        row.failures.extend(_interrupted_summary_failures(rec.summary, point))
         row.observed = f"exit {proc.returncode}; {err.strip().splitlines()[-1] if err.strip() else ''}"
     end = EndExpectation.NEVER_ENABLED if point == "configured" else EndExpectation.CONFIRMED
     what = ("drives configured, not enabled" if point == "configured"
@@ -148,6 +151,21 @@ def startup_signal_case(sig: str, point: str) -> fm.Case:
                    "start interrupted: exit 130; every enabled drive disabled and confirmed on the bus, "
                    "no enable left", run, outcome=fm.INTERRUPTED, end=end, measured_end=False,
                    fast=(sig, point) == ("SIGTERM", "enabled"))
+
+
+def _interrupted_summary_failures(summary: dict | None, point: str) -> list[str]:
+    """What the summary.json of an interrupted start must say: ended, an operator stop of the
+    start with exit 130 and, once the drives were enabled, every one confirmed disabled."""
+    if summary is None:
+        return ["no summary.json: the start's own was not left"]
+    want = {"ended": True, "outcome": outcome_mod.OPERATOR_STOP, "stop_category": "start",
+            "exit_code": outcome_mod.EXIT_INTERRUPTED}
+    failures = [f"summary.json {key} = {summary.get(key)!r}, expected {value!r}"
+                for key, value in want.items() if summary.get(key) != value]
+    stop = summary.get("drives_stop")
+    if point == "enabled" and not (stop and stop.get("all_confirmed")):
+        failures.append(f"summary.json drives_stop {stop!r}: not every drive confirmed disabled")
+    return failures
 
 
 def startup_signal_cases() -> list[fm.Case]:
