@@ -12,8 +12,10 @@ import time
 
 import can
 import pytest
+import yaml
 
 from athena_hil import config as config_mod
+from athena_hil.cli.main import main
 from athena_hil.config import HomingConfig
 from athena_hil.drivers.constants import NMT_RESET_NODE
 from athena_hil.drivers.faults import parse_personality
@@ -159,6 +161,20 @@ def test_the_simulator_refuses_a_method_it_does_not_implement(tmp_path):
     with sim_on_virtual(tmp_path, homed=False) as (path, sim):
         result, _ = _home(path, 0, HomingConfig(1, 0.0, **FAST))
         assert not result.homed and "0x6098" in result.detail
+
+
+def test_check_config_names_a_homing_method_the_simulator_does_not_implement(tmp_path, capsys):
+    data = yaml.safe_load(config_mod.DEFAULT_CONFIG_PATH.read_text())
+    data["drives"]["axes"][1]["homing"]["method"] = 1      # limit switch: real drives only
+    path = tmp_path / "robot.yaml"
+    path.write_text(yaml.safe_dump(data))
+    assert main(["check-config", str(path)]) == 0
+    warnings = [line for line in capsys.readouterr().err.splitlines()
+                if line.startswith("warning:") and "homing method" in line]
+    assert len(warnings) == 1, warnings
+    assert "drives.axes[1] (q2): homing method 1" in warnings[0] and "0x06090030" in warnings[0]
+    assert main(["check-config", str(config_mod.DEFAULT_CONFIG_PATH)]) == 0
+    assert "homing method" not in capsys.readouterr().err     # the shipped methods: all simulated
 
 
 # --------------------------------------------------------------------------- the run

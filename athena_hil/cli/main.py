@@ -62,10 +62,23 @@ def _cmd_check_config(args: argparse.Namespace) -> int:
         _print_tree(report["config"])
         print("derived:")
         _print_tree(report["derived"], indent=1)
-    for w in cfg.warnings:
+    for w in (*cfg.warnings, *_simulator_homing_notes(cfg)):
         print(f"warning: {w}", file=sys.stderr)
     print(f"{args.path}: OK", file=sys.stderr)
     return 0
+
+
+def _simulator_homing_notes(cfg) -> list[str]:
+    """The axes whose homing method the drive simulator does not implement: legal on real
+    drives, refused by ``run --sim --home``, ``home`` against ``sim-drives`` and the like."""
+    from athena_hil.drivers.simhoming import SIM_HOMING_METHODS
+
+    methods = ", ".join(str(m) for m in sorted(SIM_HOMING_METHODS))
+    return [f"{cfg.source}: drives.axes[{i}] ({axis.name}): homing method {axis.homing.method} is not one "
+            f"the drive simulator implements ({methods}); homing it on the simulator is refused "
+            "(SDO abort 0x06090030), real drives may do it"
+            for i, axis in enumerate(cfg.drives.axes)
+            if axis.homing is not None and axis.homing.method not in SIM_HOMING_METHODS]
 
 
 def _print_tree(node, indent: int = 0) -> None:
