@@ -30,6 +30,16 @@ def test_rows_round_trip_bit_exact(tmp_path):
     assert [int(r["tick"]) for r in rows] == list(range(5000))
 
 
+def test_the_writer_is_its_own_process_and_ends_with_close(tmp_path):
+    rec = Recorder(prepare_run_dir(tmp_path / "run"), [StreamSpec("t.csv", ("tick",))])
+    pid = rec.writer_pid
+    assert pid != os.getpid()
+    os.kill(pid, 0)                 # alive while the recorder is open
+    rec.close()
+    with pytest.raises(ProcessLookupError):
+        os.kill(pid, 0)             # reaped by close
+
+
 def test_existing_run_directory_is_never_overwritten(tmp_path):
     run = prepare_run_dir(tmp_path / "run")
     (run / "trajectory.csv").write_text("precious\n")

@@ -92,6 +92,11 @@ class Recorder:
         self._status_poll.register(self._proc.stdout.fileno(), select.POLLIN)
 
     @property
+    def writer_pid(self) -> int:
+        """The writer process's pid (the real-time settings keep it off the loop's core)."""
+        return self._proc.pid
+
+    @property
     def error(self) -> str | None:
         """A writer failure (e.g. disk full), or None.  Cheap; the loop polls it each cycle."""
         if self._error is None:

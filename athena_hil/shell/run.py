@@ -585,8 +585,8 @@ def _run_loop(args, plan: RunPlan, started: StartedRun, out: Path, signals: "_Si
             recorder = Recorder(out, STREAMS)
         except RecorderError as exc:
             raise StartRefused(f"the recorder cannot start: {exc}", "recorder") from None
-        # Once the simulator's thread and the recorder's writer exist (read-only use of its pid).
-        realtime = apply_realtime(cfg.loop.realtime, recorder_pid=recorder._proc.pid,
+        # Once the simulator's thread and the recorder's writer exist.
+        realtime = apply_realtime(cfg.loop.realtime, recorder_pid=recorder.writer_pid,
                                   stepped=args.fast)
         for line in realtime.report.stderr_lines():
             print(line, file=sys.stderr)
