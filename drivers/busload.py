@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Sequence
 
 WARN_FRACTION = 0.5      # config validation warns above this load
 REFUSE_FRACTION = 0.8    # and refuses above this one
@@ -84,37 +85,57 @@ class BusLoad:
         return f"{self.fraction:.1%} of {self.bitrate} bit/s worst case ({parts})"
 
 
+def default_pdo_bytes(velocity_feedforward: bool, velocity_feedback: bool) -> tuple[tuple[str, int], ...]:
+    """The (PDO, data bytes) of one drive in the default layout."""
+    frames = [("RPDO1", RPDO1_BYTES), ("TPDO1", TPDO1_BYTES)]
+    if velocity_feedforward:
+        frames.append(("RPDO2", RPDO2_BYTES))
+    if velocity_feedback:
+        frames.append(("TPDO2", TPDO2_BYTES))
+    return tuple(frames)
+
+
 def bus_load(*, setpoint_period_s: float, feedback_period_s: float, n_drives: int, bitrate: int,
              velocity_feedforward: bool, velocity_feedback: bool,
-             heartbeat_producer_s: float) -> BusLoad:
-    """Worst-case load of the cyclic traffic: per SYNC one RPDO1 per drive (+ RPDO2 with
-    velocity feed-forward) and the SYNC; per n-th SYNC one TPDO1 per drive (+ TPDO2 with
-    velocity feedback); each drive's heartbeat every producer time, and the master's
-    (which the drives supervise, 0x1016) every :func:`master_heartbeat_every` cycles.  SDO and EMCY are not cyclic and
-    are left out."""
+             heartbeat_producer_s: float,
+             pdo_bytes: Sequence[Sequence[tuple[str, int]]] | None = None) -> BusLoad:
+    """Worst-case load of the cyclic traffic: per SYNC each drive's RPDOs (RPDO1, + RPDO2
+    with velocity feed-forward) and the SYNC; per n-th SYNC each drive's TPDOs (TPDO1, +
+    TPDO2 with velocity feedback); each drive's heartbeat every producer time, and the
+    master's (which the drives supervise, 0x1016) every :func:`master_heartbeat_every`
+    cycles.  ``pdo_bytes``: per drive, the (PDO, data bytes) of every PDO it uses, where a
+    layout differs from the default (RPDOs go every SYNC, TPDOs every n-th).  SDO and EMCY
+    are not cyclic and are left out."""
     t_s = setpoint_period_s
     n = feedback_divisor(feedback_period_s, t_s)
     bits = frame_bits_worst_case
-    per_s = {
-        "RPDO1": n_drives * bits(RPDO1_BYTES) / t_s,
-        "SYNC": bits(SYNC_BYTES) / t_s,
-        "TPDO1": n_drives * bits(TPDO1_BYTES) / (n * t_s),
-        "heartbeat": n_drives * bits(HEARTBEAT_BYTES) / heartbeat_producer_s,
-        "master heartbeat": bits(HEARTBEAT_BYTES) / (
-            master_heartbeat_every(heartbeat_producer_s, t_s) * t_s),
-    }
-    if velocity_feedforward:
-        per_s["RPDO2"] = n_drives * bits(RPDO2_BYTES) / t_s
-    if velocity_feedback:
-        per_s["TPDO2"] = n_drives * bits(TPDO2_BYTES) / (n * t_s)
-    return BusLoad(bitrate, per_s, n)
+    if pdo_bytes is None:
+        pdo_bytes = [default_pdo_bytes(velocity_feedforward, velocity_feedback)] * n_drives
+    per_s: dict[str, float] = {"SYNC": bits(SYNC_BYTES) / t_s}
+    for frames in pdo_bytes:
+        for label, data_bytes in frames:
+            period_s = t_s if label.startswith("RPDO") else n * t_s
+            per_s[label] = per_s.get(label, 0.0) + bits(data_bytes) / period_s
+    per_s["heartbeat"] = n_drives * bits(HEARTBEAT_BYTES) / heartbeat_producer_s
+    per_s["master heartbeat"] = bits(HEARTBEAT_BYTES) / (master_heartbeat_every(heartbeat_producer_s, t_s) * t_s)
+    return BusLoad(bitrate, dict(sorted(per_s.items(), key=lambda kv: _CLASS_ORDER.get(kv[0], kv[0]))), n)
+
+
+# The order of the classes in a description: the PDOs by kind and number, SYNC, heartbeats.
+_CLASS_ORDER = {"RPDO1": "0", "RPDO2": "1", "RPDO3": "2", "RPDO4": "3", "SYNC": "4", "TPDO1": "5",
+                "TPDO2": "6", "TPDO3": "7", "TPDO4": "8", "heartbeat": "9", "master heartbeat": "9z"}
 
 
 def config_bus_load(cfg) -> BusLoad:
-    """:func:`bus_load` of a :class:`athena_hil.config.RobotConfig`."""
+    """:func:`bus_load` of a :class:`athena_hil.config.RobotConfig`: each axis's own PDO
+    layout (``drives.axes[i].pdo``), or the default one."""
     d = cfg.drives
+    default = default_pdo_bytes(d.velocity_feedforward, d.velocity_feedback)
+    layouts = [default if a.pdo is None else
+               tuple((m.label, -(-sum(o.bits for o in m.objects) // 8)) for m in a.pdo)
+               for a in d.axes]
     return bus_load(setpoint_period_s=cfg.timing.setpoint_period_s,
                     feedback_period_s=d.feedback_period_s, n_drives=len(d.axes),
                     bitrate=cfg.bus.bitrate, velocity_feedforward=d.velocity_feedforward,
                     velocity_feedback=d.velocity_feedback,
-                    heartbeat_producer_s=d.heartbeat_producer_s)
+                    heartbeat_producer_s=d.heartbeat_producer_s, pdo_bytes=layouts)

@@ -126,6 +126,24 @@ def test_seed_config_bus_load():
     assert load.fraction == pytest.approx(0.10075)
 
 
+def test_the_bus_load_counts_each_axis_s_own_pdo_layout():
+    """The worked example of a second drive maps a third TPDO (0x603F + 0x6061, 3 bytes) on
+    some axes: each is counted at the feedback rate beside the default frames."""
+    from pathlib import Path
+
+    example = load_config(Path(__file__).parents[1] / "config" / "examples" / "meridian_mdx20.yaml")
+    with_tpdo3 = [a for a in example.drives.axes if a.pdo and any(m.label == "TPDO3" for m in a.pdo)]
+    assert with_tpdo3
+    n = feedback_divisor(example.drives.feedback_period_s, example.timing.setpoint_period_s)
+    load = config_bus_load(example)
+    extra = len(with_tpdo3) * frame_bits_worst_case(3) / (n * example.timing.setpoint_period_s)
+    assert load.bits_per_s["TPDO3"] == pytest.approx(extra)
+    plain = dataclasses.replace(example, drives=dataclasses.replace(
+        example.drives, axes=tuple(dataclasses.replace(a, pdo=None) for a in example.drives.axes)))
+    assert load.total_bits_per_s == pytest.approx(config_bus_load(plain).total_bits_per_s + extra)
+    assert "TPDO3" in load.describe()
+
+
 def test_1khz_fits_only_with_feedback_every_second_sync():
     cfg = CFG.with_rate(1000.0)        # feedback_period_s 0.002 -> n = 2
     load = config_bus_load(cfg)
@@ -138,7 +156,7 @@ def test_1khz_fits_only_with_feedback_every_second_sync():
         every_sync.with_rate(1000.0)
 
 
-def test_issue_example_8_byte_pdos_at_1ms_do_not_fit():
+def test_8_byte_pdos_at_1ms_do_not_fit():
     # Four drives, 8-byte RPDO + TPDO every 1 ms: 8 x 135 + 55 = 1135 bits per ms.
     bits = 8 * frame_bits_worst_case(8) + frame_bits_worst_case(0)
     assert bits == 1135 and bits / 1e-3 > 1_000_000
