@@ -410,3 +410,18 @@ def test_plot_without_matplotlib_says_how_to_install(rt_run, tmp_path, capsys, m
     out = capsys.readouterr()
     assert "wake_latency_us" in out.out                     # the table is still printed
     assert "athena-hil[plot]" in out.err and not (tmp_path / "x.png").exists()
+
+
+def test_the_setpoint_frames_are_the_rpdos_of_any_layout(tmp_path):
+    """A layout may map the target position into RPDO2..4 (drives.axes[i].pdo): the input
+    delay ends at the cycle's first RPDO of the predefined set, never at a drive's TPDO."""
+    path = tmp_path / "can.log"
+    frames = [(0.010, 0x080), (0.011, 0x302), (0.012, 0x402), (0.013, 0x182), (0.014, 0x382),
+              (0.015, 0x282), (0.016, 0x57F), (0.017, 0x702), (0.018, 0x201)]
+    with can.Logger(str(path)) as log:
+        for t_s, cob in frames:
+            log.on_message_received(can.Message(timestamp=t_s, arbitration_id=cob, data=b"\x00" * 6,
+                                                is_extended_id=False))
+    sync_ns, rpdo_ns = stats_mod.load_bus_times(path, 0)
+    assert sync_ns == [10_000_000]
+    assert rpdo_ns == [11_000_000, 12_000_000, 16_000_000, 18_000_000]

@@ -22,7 +22,7 @@ mean, median, p99, p999 and max (a cyclictest-like table, or JSON):
   from the first wake-up to the last cycle's send), between SYNCs of consecutive
   wake-ups only (others counted in ``sync_pairs_excluded``);
 - ``input_delay_ms``: from each new input change (``input_change_ns`` of a
-  sampled cycle that differs from the previous one) to the first RPDO1 frame
+  sampled cycle that differs from the previous one) to the first RPDO frame
   that carried that cycle's setpoint: from ``can.log`` in real-time runs (the
   frames after ``compute_done_ns`` under ``after_compute``; those of the next
   wake-up's SYNC under ``deadline``), ``compute_done_ns`` (``after_compute``) or
@@ -87,7 +87,10 @@ TIMING_COLUMNS = ("tick", "deadline_ns", "wake_ns", "compute_done_ns", "sent_ns"
 SYNC_DEADLINE_COLUMN = "sync_deadline_ns"
 AFTER_COMPUTE, DEADLINE = "after_compute", "deadline"     # loop.send_policy
 SYNC_ID = 0x080
-RPDO1_IDS = range(0x201, 0x280)        # 0x200 + node id 1..127 (CiA 301 predefined set)
+#: The RPDOs of the CiA 301 predefined connection set: 0x200, 0x300, 0x400, 0x500 + node id
+#: 1..127.  The master sends a cycle's RPDOs together, the one with the target position first,
+#: whichever RPDO a drive's layout maps it into (drives.axes[i].pdo).
+RPDO_IDS = frozenset(base + node for base in (0x200, 0x300, 0x400, 0x500) for node in range(1, 128))
 # can.log (candump) timestamps have 1 µs resolution; a frame may appear up to that
 # much before the loop-clock instant it was written at.
 LOG_RESOLUTION_NS = 1_000
@@ -344,7 +347,7 @@ def _send_policy(path: Path, cols: dict[str, list[int]]) -> str:
 
 
 def load_bus_times(path: Path, offset_ns: int) -> tuple[list[int], list[int]]:
-    """Loop-clock ns of the SYNC and of the RPDO1 frames of a can.log, each ascending.
+    """Loop-clock ns of the SYNC and of the RPDO frames of a can.log, each ascending.
 
     The log's wall-clock seconds (1 µs resolution) are taken to integer µs and
     moved onto CLOCK_MONOTONIC by ``offset_ns`` (summary.json's
@@ -374,7 +377,7 @@ def load_bus_times(path: Path, offset_ns: int) -> tuple[list[int], list[int]]:
                 t_ns = round(msg.timestamp * 1e6) * 1000 - offset_ns
                 if msg.arbitration_id == SYNC_ID:
                     sync_ns.append(t_ns)
-                elif msg.arbitration_id in RPDO1_IDS:
+                elif msg.arbitration_id in RPDO_IDS:
                     rpdo_ns.append(t_ns)
     except (ValueError, IndexError, KeyError, UnicodeDecodeError) as exc:
         raise RunRecordError(f"{path}: not a python-can log: cannot parse the frame after "
@@ -452,7 +455,7 @@ def _new_changes(t: TimingRows) -> list[int]:
 
 def _input_delay(t: TimingRows, rows: list[int], rpdo_ns: list[int] | None,
                  period_ns: int) -> tuple[list[int], int]:
-    """Delays (ns) from each change to the first RPDO1 that carried the cycle's setpoint; and
+    """Delays (ns) from each change to the first RPDO that carried the cycle's setpoint; and
     how many had none.  after_compute: the frames after the cycle's compute, before the next
     wake-up; deadline: those of the SYNC at the wake-up of sync_deadline_ns."""
     delays, unmatched = [], 0
@@ -610,13 +613,13 @@ def _bus_records(run_dir: Path, summary: dict, t: TimingRows, changes: list[int]
         warnings.append(f"{scalars['sync_outside_cycle_window']} SYNC frames lie outside "
                         f"their cycle's {window} (clock offset drift?)")
     delays, unmatched = _input_delay(t, changes, rpdo_ns, period_ns)
-    delay_source = (f"{CAN_LOG_FILE}: first RPDO1 (0x201..0x27F) frame of the cycle "
+    delay_source = (f"{CAN_LOG_FILE}: first RPDO (0x201..0x57F, predefined set) frame of the cycle "
                     + ("(at or after compute_done_ns, before the next wake-up)"
                        if t.send_policy == AFTER_COMPUTE else
                        f"(sent with the SYNC of the next wake-up: at or after "
                        f"{SYNC_DEADLINE_COLUMN}, up to sent_ns)"))
     if unmatched:
-        warnings.append(f"{unmatched} input changes have no RPDO1 frame in their cycle "
+        warnings.append(f"{unmatched} input changes have no RPDO frame in their cycle "
                         f"in {CAN_LOG_FILE}")
     scalars.update({"input_changes": len(changes), "input_delay_unmatched": unmatched,
                     "input_delay_source": delay_source})
@@ -630,9 +633,9 @@ def _stepped_bus_records(t: TimingRows, changes: list[int],
                          period_ns: int) -> tuple[Record, Record, dict]:
     """A stepped run: no SYNC jitter; the input delay on the simulated clock."""
     delays, unmatched = _input_delay(t, changes, None, period_ns)
-    delay_source = ("timing.csv compute_done_ns (stepped run: the first RPDO1 is written "
+    delay_source = ("timing.csv compute_done_ns (stepped run: the first RPDO is written "
                     "right after it on the simulated clock)" if t.send_policy == AFTER_COMPUTE else
-                    "timing.csv sent_ns (stepped run: the first RPDO1 is written at the next "
+                    "timing.csv sent_ns (stepped run: the first RPDO is written at the next "
                     "wake-up, at sent_ns on the simulated clock)")
     scalars = {"input_changes": len(changes), "input_delay_unmatched": unmatched,
                "input_delay_source": delay_source}
