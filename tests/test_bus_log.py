@@ -136,7 +136,7 @@ def _hardware_edit(variants: list[Path]):
 @pytest.mark.realtime
 @pytest.mark.slow
 def test_four_drives_of_their_own_eds_run_on_the_hardware_path_and_their_log_shows_it(tmp_path):
-    """Done when: four EDS, extra SDO writes and a non-default PDO layout, end to end against
+    """Four EDS, extra SDO writes and a non-default PDO layout, end to end against
     sim-drives in another process; the master's can.log shows the writes, the mapping
     procedure and the cyclic frames, and stats reads it."""
     variants = _eds_variants(tmp_path)

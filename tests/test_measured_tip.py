@@ -74,7 +74,7 @@ def _floats(r: dict, *names: str) -> tuple[float, ...]:
     return tuple(float(r[n]) for n in names)
 
 
-# --------------------------------------------------------------------------- the issue's setup
+# --------------------------------------------------------------------------- the stalled-drive setup
 def slide(tmp_path: Path, start, deflection, fault: str | None, name: str = "run") -> Path:
     """Slide along a box face for 2.5 s from ``start`` (the tip pressed onto the face)."""
     scen = write_scenario(tmp_path / f"{name}.yaml", [(0.0, deflection)], duration_s=2.5,

@@ -20,7 +20,7 @@ from athena_hil.shell.outcome import EXIT_RECORDER_FAILURE
 from athena_hil.shell.recorder import Recorder, StreamSpec, prepare_run_dir, read_csv_rows
 from tests.e2e_helpers import run_sim, tolerant_config, write_scenario
 
-KILL_BOUND_NS = 100_000_000     # the bound: on disk up to 100 ms before the kill
+KILL_BOUND_NS = 100_000_000     # the bound: on disk up to 100 ms before the kill
 
 
 def _long_scenario(path: Path, duration_s: float = 60.0) -> Path:
