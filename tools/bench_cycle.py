@@ -120,6 +120,15 @@ class NullBus(can.BusABC):
         return None, False
 
 
+class NullBusDrives(CiA402Drives):
+    """The master on the null bus, where no drive answers.  The loop's end-of-run disable
+    comes after the last measured cycle and would wait out drives.state_timeout_s for a
+    confirmation that cannot come, then report every node unconfirmed: it is skipped."""
+
+    def disable(self) -> None:
+        pass
+
+
 # --------------------------------------------------------------------------- command sequences
 def table1_sequence(cycles: int, t_s: float) -> Scenario:
     """The paper's Table 1 repeated every duration_s, mirrored on odd repetitions."""
@@ -243,7 +252,7 @@ def run_sequence(cfg: RobotConfig, scenario: Scenario, *, staged: bool, bus: str
     probe = Probe(staged)
     handle = None
     if bus == "null":
-        drives = CiA402Drives(cfg, NullBus())       # never enabled: the monitor stays quiet
+        drives = NullBusDrives(cfg, NullBus())      # never enabled: the monitor stays quiet
     else:
         drives, handle = start_simulated_system(cfg, initial_q=q0, stepped=True)
         drives.configure()
