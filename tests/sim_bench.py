@@ -25,7 +25,10 @@ from athena_hil.drivers.states import PowerState, power_state
 CFG = load_config()                        # 100 Hz, nodes 1..4
 Q0 = (50.0, -200.0, 0.9, 0.0)
 NODES = [a.node_id for a in CFG.drives.axes]
-SDO_TIMEOUT_S = 0.3
+# How long an SDO client waits for an answer.  The simulator answers from a thread of this
+# process, which two CPU hogs can keep off a core for more than 0.3 s; a test that expects
+# silence waits this out.
+SDO_TIMEOUT_S = 2.0
 
 
 class Frame(NamedTuple):
