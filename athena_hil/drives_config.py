@@ -136,6 +136,11 @@ class PdoMap:
         return f"{self.kind}{self.number}"
 
     @property
+    def data_bytes(self) -> int:
+        """The frame's data length: its objects' bits, rounded up to whole bytes."""
+        return -(-sum(o.bits for o in self.objects) // 8)
+
+    @property
     def comm(self) -> int:
         """The communication parameter index (0x1400.. or 0x1800..)."""
         return (OD_RPDO_COMM_ALL if self.kind == "RPDO" else OD_TPDO_COMM_ALL)[self.number - 1]

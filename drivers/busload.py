@@ -111,19 +111,17 @@ def bus_load(*, setpoint_period_s: float, feedback_period_s: float, n_drives: in
     bits = frame_bits_worst_case
     if pdo_bytes is None:
         pdo_bytes = [default_pdo_bytes(velocity_feedforward, velocity_feedback)] * n_drives
-    per_s: dict[str, float] = {"SYNC": bits(SYNC_BYTES) / t_s}
+    rpdo: dict[str, float] = {}
+    tpdo: dict[str, float] = {}
     for frames in pdo_bytes:
         for label, data_bytes in frames:
-            period_s = t_s if label.startswith("RPDO") else n * t_s
-            per_s[label] = per_s.get(label, 0.0) + bits(data_bytes) / period_s
-    per_s["heartbeat"] = n_drives * bits(HEARTBEAT_BYTES) / heartbeat_producer_s
-    per_s["master heartbeat"] = bits(HEARTBEAT_BYTES) / (master_heartbeat_every(heartbeat_producer_s, t_s) * t_s)
-    return BusLoad(bitrate, dict(sorted(per_s.items(), key=lambda kv: _CLASS_ORDER.get(kv[0], kv[0]))), n)
-
-
-# The order of the classes in a description: the PDOs by kind and number, SYNC, heartbeats.
-_CLASS_ORDER = {"RPDO1": "0", "RPDO2": "1", "RPDO3": "2", "RPDO4": "3", "SYNC": "4", "TPDO1": "5",
-                "TPDO2": "6", "TPDO3": "7", "TPDO4": "8", "heartbeat": "9", "master heartbeat": "9z"}
+            kind, period_s = (rpdo, t_s) if label.startswith("RPDO") else (tpdo, n * t_s)
+            kind[label] = kind.get(label, 0.0) + bits(data_bytes) / period_s
+    # In a description: the RPDOs by number, SYNC, the TPDOs by number, the heartbeats.
+    per_s = {**dict(sorted(rpdo.items())), "SYNC": bits(SYNC_BYTES) / t_s, **dict(sorted(tpdo.items())),
+             "heartbeat": n_drives * bits(HEARTBEAT_BYTES) / heartbeat_producer_s,
+             "master heartbeat": bits(HEARTBEAT_BYTES) / (master_heartbeat_every(heartbeat_producer_s, t_s) * t_s)}
+    return BusLoad(bitrate, per_s, n)
 
 
 def config_bus_load(cfg) -> BusLoad:
@@ -132,7 +130,7 @@ def config_bus_load(cfg) -> BusLoad:
     d = cfg.drives
     default = default_pdo_bytes(d.velocity_feedforward, d.velocity_feedback)
     layouts = [default if a.pdo is None else
-               tuple((m.label, -(-sum(o.bits for o in m.objects) // 8)) for m in a.pdo)
+               tuple((m.label, m.data_bytes) for m in a.pdo)
                for a in d.axes]
     return bus_load(setpoint_period_s=cfg.timing.setpoint_period_s,
                     feedback_period_s=d.feedback_period_s, n_drives=len(d.axes),
