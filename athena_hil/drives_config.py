@@ -59,6 +59,9 @@ HOMING_AT_CURRENT_POSITION = (35, 37)
 DEFAULT_STATE_TIMEOUT_S = 2.0
 MAX_SDO_RETRIES = 10
 MAX_DEMAND_LATENCY_SYNCS = 32
+#: drives.feedback_stale_periods: feedback older than this many feedback periods is stale.
+DEFAULT_FEEDBACK_STALE_PERIODS = 3
+MAX_FEEDBACK_STALE_PERIODS = 50
 #: The objects the master writes every cycle (the only ones an RPDO may carry).
 MASTER_WRITES = (OD_CONTROLWORD, OD_TARGET_POSITION, OD_VELOCITY_OFFSET)
 PDO_MAX_BITS = 64
@@ -190,6 +193,7 @@ class DrivesConfig:
     fault_reset_on_start: bool = False          # reset a drive found in FAULT at start (as run --fault-reset)
     demand_latency_syncs: int = 1               # SYNCs from a target to the feedback that follows it
     identity: DriveIdentity | None = None       # 0x1018 vendor and product every drive must report
+    feedback_stale_periods: int = DEFAULT_FEEDBACK_STALE_PERIODS   # FEEDBACK_STALE beyond this age
 
     def identity_of(self, axis_index: int) -> DriveIdentity | None:
         """The identity axis ``axis_index`` must report: its own, else ``drives.identity``."""
@@ -517,7 +521,8 @@ def parse_drives(root: Section, base_dir: Path) -> DrivesConfig:
         sec.integer("sdo_retries", minimum=0, default=DrivesConfig.sdo_retries),
         sec.boolean("fault_reset_on_start", default=DrivesConfig.fault_reset_on_start),
         sec.integer("demand_latency_syncs", minimum=0, default=DrivesConfig.demand_latency_syncs),
-        _parse_identity(sec) if sec.has("identity") else None)
+        _parse_identity(sec) if sec.has("identity") else None,
+        sec.integer("feedback_stale_periods", minimum=1, default=DrivesConfig.feedback_stale_periods))
     for i, ax in enumerate(axes):
         if ax.pdo is not None:
             check_pdo_layout(sec, f"axes[{i}].pdo", ax.pdo, drives.velocity_feedforward,
@@ -534,6 +539,10 @@ def _check_drive_numbers(sec: Section, drives: DrivesConfig, ids: list[int]) -> 
         raise sec.error("demand_latency_syncs", drives.demand_latency_syncs,
                         f"an integer in 0..{MAX_DEMAND_LATENCY_SYNCS} (SYNCs from a target to "
                         "the feedback position that follows it)")
+    if drives.feedback_stale_periods > MAX_FEEDBACK_STALE_PERIODS:
+        raise sec.error("feedback_stale_periods", drives.feedback_stale_periods,
+                        f"an integer in 1..{MAX_FEEDBACK_STALE_PERIODS} (feedback periods without "
+                        "a TPDO before the drive's feedback is stale and the run quick-stops)")
     # The drives supervise the master by its heartbeat (0x1016): its node id must be free,
     # and the consumer time a whole number of ms (0x1016 bits 0..15) above the producer time.
     if drives.master_node_id > 127 or drives.master_node_id in ids:

@@ -33,7 +33,7 @@ class DriveEventKind(enum.Enum):
     FAULT = "fault"                      # statusword fault bit (3) rose
     EMCY = "emcy"                        # an EMCY frame with a non-zero error code
     HEARTBEAT_LOST = "heartbeat_lost"    # no heartbeat for > 1.5 x producer time
-    FEEDBACK_STALE = "feedback_stale"    # no feedback TPDO for > 3 feedback periods
+    FEEDBACK_STALE = "feedback_stale"    # no feedback TPDO for > drives.feedback_stale_periods
     FOLLOWING_ERROR = "following_error"  # statusword bit 13, EMCY 0x8611, or |target - actual| > window
     UNEXPECTED_FRAME = "unexpected_frame"  # a frame nobody here expects (first one per CAN id)
     SEND_ERROR = "send_error"            # the bus refused a frame; that cycle's SYNC is not sent

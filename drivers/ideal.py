@@ -42,7 +42,8 @@ class IdealDrives(Drives):
         self.scales = axis_scales(cfg)
         self.t_s = cfg.timing.setpoint_period_s
         self.monitor = DriveMonitor(self.scales, cfg.drives.following_error_window, self.t_s,
-                                    config_feedback_divisor(cfg), cfg.drives.heartbeat_producer_s)
+                                    config_feedback_divisor(cfg), cfg.drives.heartbeat_producer_s,
+                                    stale_periods=cfg.drives.feedback_stale_periods)
         self.positions = list(initial_q if initial_q is not None else
                               [(lo + hi) / 2 for lo, hi in cfg.limits.joints.position])
         self.statuswords = [_SW_SWITCH_ON_DISABLED] * len(self.scales)

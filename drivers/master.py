@@ -765,7 +765,8 @@ class CiA402Drives(_BringUp, _Stops, Drives):
         self.state_timeout_syncs = max(1, math.ceil(d.state_timeout_s / self.t_s - 1e-9))
         self.monitor = DriveMonitor(self.scales, d.following_error_window, self.t_s,
                                     self.n_feedback, d.heartbeat_producer_s,
-                                    demand_latency_syncs=d.demand_latency_syncs)
+                                    demand_latency_syncs=d.demand_latency_syncs,
+                                    stale_periods=d.feedback_stale_periods)
         self.counters = dict.fromkeys(_COUNTERS, 0)
         self.unexpected_by_id: dict[int, int] = {}
         self.network = canopen.Network(bus)

@@ -61,19 +61,21 @@ class DriveMonitor:
       drive's demand latency in SYNCs (``demand_latency_syncs``): a drive reports at SYNC k
       where it got to with the target it was sent L SYNCs before;
     - HEARTBEAT_LOST when the last heartbeat is older than 1.5 x producer time;
-    - FEEDBACK_STALE when the last feedback is older than 3 feedback periods.
+    - FEEDBACK_STALE when the last feedback is older than ``stale_periods`` feedback periods
+      (``drives.feedback_stale_periods``, default 3).
 
     Each condition gives one event per episode (re-armed once it clears).
     """
 
     def __init__(self, scales: Sequence[AxisScale], windows: Sequence[float], t_s: float,
                  feedback_divisor: int, heartbeat_producer_s: float | None,
-                 demand_latency_syncs: int = 0):
+                 demand_latency_syncs: int = 0, stale_periods: int = 3):
         self.axes = [_AxisWatch(s, w) for s, w in zip(scales, windows, strict=True)]
         self.demand_latency_syncs = demand_latency_syncs
         self._history_ticks = TARGET_HISTORY_TICKS + demand_latency_syncs
         self._by_node = {s.node_id: i for i, s in enumerate(scales)}
-        self.stale_after_ticks = 3 * feedback_divisor
+        self.stale_periods = stale_periods
+        self.stale_after_ticks = stale_periods * feedback_divisor
         # Heartbeat lost when age * t_s > 1.5 * producer; compared in ticks.
         self.heartbeat_limit_ticks = (None if heartbeat_producer_s is None
                                       else 1.5 * heartbeat_producer_s / t_s)
@@ -199,7 +201,7 @@ class DriveMonitor:
                 a.stale = True
                 self.event(DriveEventKind.FEEDBACK_STALE, i, tick,
                            f"no feedback for {tick - a.feedback_tick} ticks "
-                           f"(limit {self.stale_after_ticks} = 3 feedback periods)")
+                           f"(limit {self.stale_after_ticks} = {self.stale_periods} feedback periods)")
             if (self.heartbeat_limit_ticks is not None and a.heartbeat_tick is not None
                     and not a.heartbeat_lost and tick - a.heartbeat_tick > self.heartbeat_limit_ticks):
                 a.heartbeat_lost = True

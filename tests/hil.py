@@ -48,6 +48,12 @@ STOP_TIMEOUT_S = 5.0
 #: A real-time run on a machine busy with other tests: the overrun stop is kept out of reach
 #: (a test of the bus must not end in a stop of the loop's timing).
 TOLERATED_OVERRUNS = 1_000_000
+#: The drives' feedback is stale after this many feedback periods (the shipped config: 3, i.e.
+#: 30 ms at 100 Hz).  Between the master and the drives here lie three processes, a websocket
+#: relay and the GIL of each; on a shared test host that path has stalled for more than 30 ms
+#: with every drive well.  120 ms keeps a stall of the host from reading as a dead drive, and
+#: stays below the heartbeat's 150 ms (1.5 x 0x1017), so FEEDBACK_STALE still comes first.
+BENCH_FEEDBACK_STALE_PERIODS = 12
 _SERVER_URL = re.compile(r"Connect using channel 'ws://localhost:(\d+)/'")
 #: SCHED_FIFO priority of the bus relay and of sim-drives where the user may set one: below the
 #: loop's (loop.realtime.fifo_priority, 80), above everything else, so the two processes that
@@ -239,12 +245,14 @@ class MasterRun:
 
 
 def write_hil_config(path: Path, endpoint: CanEndpoint, edit: Callable[[dict], None] | None = None) -> Path:
-    """A copy of the shipped robot.yaml whose ``bus:`` names ``endpoint`` (and the overrun stop
-    out of reach, see :data:`TOLERATED_OVERRUNS`), changed further by ``edit(data)``."""
+    """A copy of the shipped robot.yaml whose ``bus:`` names ``endpoint`` (the overrun stop out
+    of reach, see :data:`TOLERATED_OVERRUNS`, and the stale limit of
+    :data:`BENCH_FEEDBACK_STALE_PERIODS`), changed further by ``edit(data)``."""
     data = yaml.safe_load(config_mod.DEFAULT_CONFIG_PATH.read_text())
     data["bus"] = {"interface": endpoint.interface, "channel": endpoint.channel,
                    "bitrate": endpoint.bitrate}
     data["watchdog"]["max_consecutive_overruns"] = TOLERATED_OVERRUNS
+    data["drives"]["feedback_stale_periods"] = BENCH_FEEDBACK_STALE_PERIODS
     if edit is not None:
         edit(data)
     path.write_text(yaml.safe_dump(data, sort_keys=False))

@@ -301,17 +301,19 @@ def test_shipped_drives_bring_up_keys():
     d = C.load_config().drives
     assert (d.boot_timeout_s, d.sdo_retries, d.state_timeout_s) == (5.0, 2, 2.0)
     assert (d.fault_reset_on_start, d.demand_latency_syncs, d.identity) == (False, 1, None)
+    assert d.feedback_stale_periods == 3
 
 
 def test_drives_bring_up_keys_default_when_absent(raw):
     def drop(d):
         for key in ("boot_timeout_s", "sdo_retries", "state_timeout_s", "fault_reset_on_start",
-                    "demand_latency_syncs"):
+                    "demand_latency_syncs", "feedback_stale_periods"):
             d["drives"].pop(key, None)
 
     d = _parsed(raw, drop).drives
     assert d.boot_timeout_s >= 5.0 and d.state_timeout_s >= 2.0
     assert (d.sdo_retries, d.fault_reset_on_start, d.demand_latency_syncs, d.identity) == (2, False, 1, None)
+    assert d.feedback_stale_periods == 3
 
 
 def test_drives_identity_is_read_as_unsigned_32_bit_numbers(raw):
@@ -329,6 +331,9 @@ def test_drives_identity_is_read_as_unsigned_32_bit_numbers(raw):
     ("fault_reset_on_start", "yes", "true or false"),
     ("demand_latency_syncs", 33, "an integer in 0..32"),
     ("demand_latency_syncs", -1, "an integer >= 0"),
+    ("feedback_stale_periods", 0, "an integer >= 1"),
+    ("feedback_stale_periods", 51, "an integer in 1..50"),
+    ("feedback_stale_periods", 2.5, "an integer"),
     ("identity", [1, 2], "a mapping (section)"),
     ("identity", {"vendor_id": 1}, "'drives.identity.product_code' is missing"),
     ("identity", {"vendor_id": 1, "product_code": 2, "revision": 3}, "unknown key 'drives.identity.revision'"),

@@ -465,6 +465,21 @@ def test_ideal_faults_come_out_typed():
         d.enable(12)
 
 
+@pytest.mark.parametrize("periods", [1, 3, 12])
+def test_feedback_is_stale_after_the_configured_feedback_periods(periods):
+    cfg = dataclasses.replace(CFG, drives=dataclasses.replace(CFG.drives, feedback_stale_periods=periods))
+    d = IdealDrives(cfg, initial_q=Q0, faults=[FaultSpec("tpdo_stop", 5, 4)])
+    d.configure()
+    d.enable(0)
+    stale = []
+    for k in range(1, 30):
+        d.write(k, Q0)
+        stale += [e for e in d.poll_events(k) if e.kind is DriveEventKind.FEEDBACK_STALE]
+    # The last feedback of node 4 is tick 4's; stale once its age exceeds the limit (n = 1).
+    assert [(e.node_id, e.tick) for e in stale] == [(4, 4 + periods + 1)]
+    assert f"(limit {periods} = {periods} feedback periods)" in stale[0].detail
+
+
 def test_ideal_heartbeat_lost_after_one_and_a_half_producer_times():
     d = _ideal([FaultSpec("heartbeat_stop", 1, 3)])
     lost = []

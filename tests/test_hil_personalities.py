@@ -24,7 +24,7 @@ from athena_hil.drivers.master import DISABLED_STATES
 from athena_hil.drivers.states import power_state
 from athena_hil.shell.outcome import EXIT_INTERRUPTED, EXIT_OK, EXIT_REFUSED
 from tests.e2e_helpers import summary
-from tests.hil import hil_bench
+from tests.hil import BENCH_FEEDBACK_STALE_PERIODS, hil_bench
 
 pytestmark = [pytest.mark.realtime, pytest.mark.slow]
 
@@ -33,6 +33,11 @@ NODES = (1, 2, 3, 4)
 EMCY_HEARTBEAT = 0x8130
 #: After the master's exit: longer than the drives' consumer time (0.3 s), twice.
 AFTER_EXIT_S = 0.8
+#: The SYNC watchdog of the ``sync_watchdog`` drives, in SYNC periods: the bench's stall
+#: tolerance (:data:`tests.hil.BENCH_FEEDBACK_STALE_PERIODS`), so that a stall of the shared
+#: host's relay does not read as a master that paused its SYNC.  A master that leaves an enabled
+#: drive without SYNC for longer, at the start-up, in the loop or in the stop, still faults it.
+SYNC_WATCHDOG_PERIODS = BENCH_FEEDBACK_STALE_PERIODS
 
 
 @pytest.fixture(scope="module")
@@ -138,7 +143,8 @@ def _latency(syncs: int):
     ("factory_tpdos", None),            # TPDO3/TPDO4 valid and event-driven at power-on
     # One more SYNC of demand latency, every drive: drives.demand_latency_syncs says so.
     ("demand_latency=1", _latency(2)),
-    ("sync_watchdog=2", None),          # faults when SYNC is missing for 2.5 periods while enabled
+    # faults when SYNC is missing for SYNC_WATCHDOG_PERIODS + 0.5 periods while enabled
+    (f"sync_watchdog={SYNC_WATCHDOG_PERIODS}", None),
     ("lost_sdo_answer:2", None),        # the first answer of the TPDO1 mapping is lost
     ("slow_sdo=50", None),              # every SDO answer 50 ms late
 ], ids=lambda v: v if isinstance(v, str) else "")
@@ -165,8 +171,8 @@ def test_drives_that_boot_after_the_master_started_complete_table1(tmp_path, sim
 
 def test_every_personality_at_once_completes_table1(tmp_path, sim_end_tip):
     every = ["boot_delay:1=1500", "slow_enable:2=800", "no_rtr", "emcy_cob_id_const",
-             "factory_tpdos", "demand_latency=1", "sync_watchdog:4=2", "lost_sdo_answer:4",
-             "slow_sdo:1=20"]
+             "factory_tpdos", "demand_latency=1", f"sync_watchdog:4={SYNC_WATCHDOG_PERIODS}",
+             "lost_sdo_answer:4", "slow_sdo:1=20"]
     args = [a for p in every for a in ("--personality", p)]
     with hil_bench(tmp_path, sim_args=args, wait_for_boot=False, edit_config=_latency(2)) as bench:
         _completes(bench, sim_end_tip)

@@ -148,13 +148,15 @@ def test_a_switch_beyond_the_travel_is_a_homing_error(tmp_path):
 def test_ctrl_c_halts_the_homing(tmp_path):
     with sim_on_virtual(tmp_path, initial_q=(50.0, -200.0, 0.9, 0.0), homed=False,
                         edit=_switch_at_2_mm) as (path, sim):
-        t0 = time.monotonic()
-        result, _ = _home(path, 0, HomingConfig(21, 2.0, **FAST),
-                          stop_requested=lambda: time.monotonic() - t0 > 0.3)
-        assert not result.homed and "interrupted" in result.detail
         drive = sim.drives[0]
+        # Ctrl-C once the search has moved the axis 5 mm (from 50 mm towards the switch at 2 mm):
+        # the request comes while the drive is certainly moving, however slow the host.
+        moved_5_mm = 45.0 * drive.scale.counts_per_unit
+        result, _ = _home(path, 0, HomingConfig(21, 2.0, **FAST),
+                          stop_requested=lambda: drive.position < moved_5_mm)
+        assert not result.homed and "interrupted" in result.detail
         assert drive.state is PowerState.SWITCH_ON_DISABLED and drive.velocity == 0.0
-        assert 5.0 < result.position < 49.0             # it had moved, and stopped
+        assert 5.0 < result.position < 45.0             # it had moved, and stopped before the switch
 
 
 def test_the_simulator_refuses_a_method_it_does_not_implement(tmp_path):

@@ -574,7 +574,7 @@ def _every_node(kind: str) -> list[ExpectedEvent]:
 
 def _stale_bound(ctx: Context) -> float:
     from athena_hil.drivers.busload import config_feedback_divisor as feedback_divisor
-    return (3 * feedback_divisor(ctx.cfg) + 2) * ctx.t_s
+    return (ctx.cfg.drives.feedback_stale_periods * feedback_divisor(ctx.cfg) + 2) * ctx.t_s
 
 
 def _lag_bound(ctx: Context) -> float:

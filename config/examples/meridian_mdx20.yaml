@@ -106,6 +106,7 @@ drives:
   state_timeout_s: 2.0         # per CiA 402 transition (commutation, brake release take time)
   fault_reset_on_start: false  # true: reset a drive found in FAULT at start (run --fault-reset)
   demand_latency_syncs: 1      # following check: target of SYNC k - 1 against feedback of SYNC k
+  feedback_stale_periods: 3    # no feedback for more than this many feedback periods: FEEDBACK_STALE, quick stop
   identity: {vendor_id: 0x00000C1A, product_code: 0x00002014}   # every drive must be an MDX-20
   axes:
     # Meridian Motion MDX-20 (drivers/eds/meridian_mdx20.eds; an example drive): 2 RPDOs of 2

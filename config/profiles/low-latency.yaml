@@ -108,6 +108,7 @@ drives:
   state_timeout_s: 2.0         # per CiA 402 transition (commutation, brake release take time)
   fault_reset_on_start: false  # true: reset a drive found in FAULT at start (run --fault-reset)
   demand_latency_syncs: 1      # following check: target of SYNC k - 1 against feedback of SYNC k
+  feedback_stale_periods: 3    # no feedback for more than this many feedback periods: FEEDBACK_STALE, quick stop
   # identity: {vendor_id: 0x0000009A, product_code: 0x00030924}   # 0x1018 every drive must report
   axes:
     - {name: q1, node_id: 1, counts_per_unit: 1000.0,   sign: 1, offset_counts: 0,    # counts/mm

@@ -58,6 +58,7 @@ drives:
   state_timeout_s: 2.0
   fault_reset_on_start: false
   demand_latency_syncs: 1
+  feedback_stale_periods: 3
 bus: {interface: socketcan, channel: can0, bitrate: 1000000}
 simulator:
   max_velocity: [100.0, 100.0, 3.0, 6.0]

@@ -58,6 +58,7 @@ drives:
   state_timeout_s: 2.0
   fault_reset_on_start: false
   demand_latency_syncs: 1
+  feedback_stale_periods: 3
   axes:
   - name: q1
     node_id: 1

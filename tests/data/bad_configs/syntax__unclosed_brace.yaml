@@ -1,4 +1,4 @@
-# expect: line 120, column 7 | a flow mapping
+# expect: line 121, column 7 | a flow mapping
 # ATHENA parallel robot for pancreatic MIS: the robot as the bridge sees it.
 #
 # Defaults are the paper's case study (Section 4). Every key carries its
@@ -104,6 +104,7 @@ drives:
   state_timeout_s: 2.0         # per CiA 402 transition (commutation, brake release take time)
   fault_reset_on_start: false  # true: reset a drive found in FAULT at start (run --fault-reset)
   demand_latency_syncs: 1      # following check: target of SYNC k - 1 against feedback of SYNC k
+  feedback_stale_periods: 3    # no feedback for more than this many feedback periods: FEEDBACK_STALE, quick stop
   # identity: {vendor_id: 0x0000009A, product_code: 0x00030924}   # 0x1018 every drive must report
   axes:
     # Per axis also (docs/bring-up.md): eds (EDS or DCF, relative to this file; default the
