@@ -48,12 +48,16 @@ STOP_TIMEOUT_S = 5.0
 #: A real-time run on a machine busy with other tests: the overrun stop is kept out of reach
 #: (a test of the bus must not end in a stop of the loop's timing).
 TOLERATED_OVERRUNS = 1_000_000
-#: The drives' feedback is stale after this many feedback periods (the shipped config: 3, i.e.
-#: 30 ms at 100 Hz).  Between the master and the drives here lie three processes, a websocket
-#: relay and the GIL of each; on a shared test host that path has stalled for more than 30 ms
-#: with every drive well.  120 ms keeps a stall of the host from reading as a dead drive, and
-#: stays below the heartbeat's 150 ms (1.5 x 0x1017), so FEEDBACK_STALE still comes first.
-BENCH_FEEDBACK_STALE_PERIODS = 12
+#: What the two-process bench tolerates of its own transport.  Between the master and the drives
+#: lie three processes, a websocket relay and the GIL of each; on a shared test host that path
+#: has stalled for more than 30 ms, and up to about 80 ms, with every drive well.  The shipped
+#: config reads a stall that long as a dead drive: stale feedback after 3 feedback periods (30 ms
+#: at 100 Hz), a lost heartbeat after 1.5 x 0x1017 = 150 ms.  The bench allows 200 ms of stale
+#: feedback and a 200 ms heartbeat (lost after 300 ms; the drives' consumer time 0x1016 is three
+#: beats, 0.6 s), so FEEDBACK_STALE still comes before HEARTBEAT_LOST.
+BENCH_FEEDBACK_STALE_PERIODS = 20
+BENCH_HEARTBEAT_PRODUCER_S = 0.2
+BENCH_MASTER_HEARTBEAT_TIMEOUT_S = 3 * BENCH_HEARTBEAT_PRODUCER_S
 _SERVER_URL = re.compile(r"Connect using channel 'ws://localhost:(\d+)/'")
 #: SCHED_FIFO priority of the bus relay and of sim-drives where the user may set one: below the
 #: loop's (loop.realtime.fifo_priority, 80), above everything else, so the two processes that
@@ -245,18 +249,25 @@ class MasterRun:
 
 
 def write_hil_config(path: Path, endpoint: CanEndpoint, edit: Callable[[dict], None] | None = None) -> Path:
-    """A copy of the shipped robot.yaml whose ``bus:`` names ``endpoint`` (the overrun stop out
-    of reach, see :data:`TOLERATED_OVERRUNS`, and the stale limit of
-    :data:`BENCH_FEEDBACK_STALE_PERIODS`), changed further by ``edit(data)``."""
+    """A copy of the shipped robot.yaml whose ``bus:`` names ``endpoint`` (and the overrun stop
+    out of reach, see :data:`TOLERATED_OVERRUNS`), changed further by ``edit(data)``."""
     data = yaml.safe_load(config_mod.DEFAULT_CONFIG_PATH.read_text())
     data["bus"] = {"interface": endpoint.interface, "channel": endpoint.channel,
                    "bitrate": endpoint.bitrate}
     data["watchdog"]["max_consecutive_overruns"] = TOLERATED_OVERRUNS
-    data["drives"]["feedback_stale_periods"] = BENCH_FEEDBACK_STALE_PERIODS
     if edit is not None:
         edit(data)
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     return path
+
+
+def tolerate_relay_stalls(data: dict) -> None:
+    """The two-process bench's limits for its transport's stalls (see
+    :data:`BENCH_FEEDBACK_STALE_PERIODS`), in a robot.yaml's ``data``."""
+    drives = data["drives"]
+    drives["feedback_stale_periods"] = BENCH_FEEDBACK_STALE_PERIODS
+    drives["heartbeat_producer_s"] = BENCH_HEARTBEAT_PRODUCER_S
+    drives["master_heartbeat_timeout_s"] = BENCH_MASTER_HEARTBEAT_TIMEOUT_S
 
 
 def initial_q_of_tip(config_path: Path, tip_mm: Sequence[float]) -> tuple[float, float, float, float]:
@@ -311,8 +322,10 @@ def hil_bench(tmp_path: Path, *, sim_args: Sequence[str] = (), wait_for_boot: bo
               vcan0: bool = False) -> Iterator[HilBench]:
     """Start the bus (python-can-remote server, or vcan0 with ``vcan0=True``), a frame monitor,
     and ``athena-hil sim-drives SIM_ARGS`` standing at ``initial_tip_mm`` (default the config's
-    X0) -- then yield the :class:`HilBench`.  ``wait_for_boot``: wait (bounded) for every
-    node's boot-up message before yielding.  Everything is stopped on the way out."""
+    X0) -- then yield the :class:`HilBench`.  The config is the shipped one on that bus, with
+    the bench's stall limits (:func:`tolerate_relay_stalls`), then ``edit_config``.
+    ``wait_for_boot``: wait (bounded) for every node's boot-up message before yielding.
+    Everything is stopped on the way out."""
     with contextlib.ExitStack() as stack:
         if vcan0:
             endpoint = CanEndpoint("socketcan", "vcan0")
@@ -320,7 +333,12 @@ def hil_bench(tmp_path: Path, *, sim_args: Sequence[str] = (), wait_for_boot: bo
             server = RemoteCanServer(tmp_path / "can_remote.log")
             stack.callback(server.stop)
             endpoint = server.endpoint
-        config_path = write_hil_config(tmp_path / "robot.yaml", endpoint, edit_config)
+
+        def edit(data: dict) -> None:
+            tolerate_relay_stalls(data)
+            if edit_config is not None:
+                edit_config(data)
+        config_path = write_hil_config(tmp_path / "robot.yaml", endpoint, edit)
         cfg = config_mod.load_config(config_path)
         tip = cfg.initial_tip_mm if initial_tip_mm is None else initial_tip_mm
         q0 = initial_q_of_tip(config_path, tip)

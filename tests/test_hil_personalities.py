@@ -24,15 +24,15 @@ from athena_hil.drivers.master import DISABLED_STATES
 from athena_hil.drivers.states import power_state
 from athena_hil.shell.outcome import EXIT_INTERRUPTED, EXIT_OK, EXIT_REFUSED
 from tests.e2e_helpers import summary
-from tests.hil import BENCH_FEEDBACK_STALE_PERIODS, hil_bench
+from tests.hil import BENCH_FEEDBACK_STALE_PERIODS, BENCH_MASTER_HEARTBEAT_TIMEOUT_S, hil_bench
 
 pytestmark = [pytest.mark.realtime, pytest.mark.slow]
 
 TABLE1 = ("--input", "scenario", "--scenario", "paper-table1")
 NODES = (1, 2, 3, 4)
 EMCY_HEARTBEAT = 0x8130
-#: After the master's exit: longer than the drives' consumer time (0.3 s), twice.
-AFTER_EXIT_S = 0.8
+#: After the master's exit: the drives' consumer time on the bench, twice.
+AFTER_EXIT_S = 2 * BENCH_MASTER_HEARTBEAT_TIMEOUT_S
 #: The SYNC watchdog of the ``sync_watchdog`` drives, in SYNC periods: the bench's stall
 #: tolerance (:data:`tests.hil.BENCH_FEEDBACK_STALE_PERIODS`), so that a stall of the shared
 #: host's relay does not read as a master that paused its SYNC.  A master that leaves an enabled
