@@ -82,8 +82,8 @@ loop:
     # Optional, SCHED_FIFO of what the cycle depends on (defaults relative to fifo_priority):
     #   simulator_priority     the in-process drive simulator's thread (fifo_priority - 1)
     #   bus_receive_priority   python-can receive (Notifier) threads (fifo_priority + 1)
-    #   recorder_priority      the recorder's writer process (fifo_priority // 2, at most
-    #                          fifo_priority and simulator_priority)
+    #   recorder_priority      the recorder's writer process and the can.log writer thread
+    #                          (fifo_priority // 2, at most fifo_priority and simulator_priority)
     #   simulator_on_loop_cpu  the simulator's thread and the loop's on one CPU (true)
     cpu_affinity: []       # the loop's thread; e.g. [3] for an isolated core
     lock_memory: true      # mlockall(MCL_CURRENT | MCL_FUTURE)

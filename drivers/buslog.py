@@ -24,6 +24,8 @@ import can
 
 #: The writer thread drains the recorded frames this often,
 FLUSH_PERIOD_S = 0.05
+#: The writer thread's name, by which the run's real-time settings find it.
+WRITER_THREAD_NAME = "can.log writer"
 #: this many frames at a time.
 DRAIN_BATCH = 32
 #: The channel name of a simulated run's log.
@@ -55,7 +57,7 @@ class BusLog:
         self._pending: collections.deque = collections.deque()
         self._file = open(self.path, "w", encoding="ascii", buffering=1 << 16)  # noqa: SIM115
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="can.log writer", daemon=True)
+        self._thread = threading.Thread(target=self._run, name=WRITER_THREAD_NAME, daemon=True)
         self._thread.start()
 
     def record(self, timestamp: float, msg: can.Message) -> None:

@@ -257,6 +257,9 @@ sim = threading.Thread(target=stop.wait, name="drive-simulator", daemon=True)
 sim.start()
 other = threading.Thread(target=stop.wait, name="something-else", daemon=True)
 other.start()
+import tempfile, pathlib
+from athena_hil.drivers.buslog import BusLog
+bus_log = BusLog(pathlib.Path(tempfile.mkdtemp()) / "can.log", "can0")
 session = apply_realtime(dataclasses.replace(rt, cpu_affinity=(0,)))
 during = {"loop": os.sched_getscheduler(0) & ~os.SCHED_RESET_ON_FORK,
           "loop_priority": os.sched_getparam(0).sched_priority,
@@ -265,12 +268,14 @@ during = {"loop": os.sched_getscheduler(0) & ~os.SCHED_RESET_ON_FORK,
           "sim_affinity": sorted(os.sched_getaffinity(sim.native_id)),
           "other_affinity": sorted(os.sched_getaffinity(other.native_id)),
           "other": os.sched_getscheduler(other.native_id),
+          "bus_log": [os.sched_getparam(t.native_id).sched_priority
+                      for t in threading.enumerate() if t.name == "can.log writer"],
           "notifier": [os.sched_getparam(t.native_id).sched_priority
                        for t in threading.enumerate() if t.name.startswith("Notifier for bus")]}
 session.restore()
 session.restore()
 after = (os.sched_getscheduler(0), sorted(os.sched_getaffinity(0)))
-stop.set(); notifier.stop(); bus.shutdown()
+stop.set(); notifier.stop(); bus.shutdown(); bus_log.close()
 print(json.dumps({"before": before, "during": during, "after": after, "gc_after": gc.isenabled(),
                   "applied": session.report.applied}))
 """
@@ -288,10 +293,13 @@ def test_in_process_settings_are_undone_and_threads_found_by_name():
     assert r["during"]["other_affinity"] == r["before"][1]
     assert r["during"]["gc"] is False
     assert r["during"]["sim"] == 79 and r["during"]["notifier"] == [81]
+    assert r["during"]["bus_log"] == [40]       # recorder_priority: it shares the loop's GIL
     assert r["during"]["other"] == SCHED_OTHER           # only the threads the cycle depends on
     assert r["after"] == r["before"] and r["before"][0] == SCHED_OTHER
     assert r["gc_after"] is True
     assert any(a.startswith("loop thread (tid ") and a.endswith(": CPU affinity [0]")
                for a in r["applied"])
     assert any(a.startswith("bus receive thread (tid ") and a.endswith(": SCHED_FIFO 81")
+               for a in r["applied"])
+    assert any(a.startswith("can.log writer thread (tid ") and a.endswith(": SCHED_FIFO 40")
                for a in r["applied"])

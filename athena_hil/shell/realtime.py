@@ -10,7 +10,9 @@ before the first cycle.  What it puts under SCHED_FIFO, each at its
 - the in-process drive simulator's receive thread of a real-time ``--sim`` run, found by its
   name among :func:`threading.enumerate` (``simulator_priority``);
 - python-can's receive (Notifier) threads, found the same way (``bus_receive_priority``);
-- the recorder's writer process, by its pid (``recorder_priority``, the lowest).
+- the recorder's writer process, by its pid, and the can.log writer thread, by its name
+  (``recorder_priority``, the lowest): the thread shares the loop's GIL, and under normal
+  scheduling a CPU hog could keep it off a CPU while it holds the GIL, and the loop with it.
 
 Every setting is tried on its own and a failure never stops the run.  ``loop.realtime.enabled``
 decides what a failure is: ``auto`` gathers the settings this user may not make into one
@@ -35,6 +37,7 @@ from dataclasses import dataclass
 from typing import NamedTuple, Sequence
 
 from athena_hil.config import RealtimeConfig, RealtimeMode
+from athena_hil.drivers.buslog import WRITER_THREAD_NAME as BUS_LOG_THREAD_NAME
 
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
 
@@ -233,8 +236,9 @@ def _pin(rt: RealtimeConfig, scheduled: Sequence[Target]) -> _Made:
 
 def cycle_targets(rt: RealtimeConfig, recorder_pid: int | None = None,
                   threads: Sequence[threading.Thread] | None = None) -> list[Target]:
-    """The calling thread (the loop), the simulator's and python-can's receive threads
-    among ``threads`` (default: every thread of the process), and the recorder writer."""
+    """The calling thread (the loop), the simulator's and python-can's receive threads and
+    the can.log writer among ``threads`` (default: every thread of the process), and the
+    recorder writer."""
     targets = [Target("loop thread", f"tid {threading.get_native_id()}", 0, rt.fifo_priority)]
     current = threading.current_thread()
     for thread in threading.enumerate() if threads is None else threads:
@@ -244,6 +248,8 @@ def cycle_targets(rt: RealtimeConfig, recorder_pid: int | None = None,
             role, priority = SIMULATOR_ROLE, rt.simulator_priority
         elif thread.name.startswith(BUS_RECEIVE_THREAD_PREFIX):
             role, priority = "bus receive thread", rt.bus_receive_priority
+        elif thread.name == BUS_LOG_THREAD_NAME:
+            role, priority = "can.log writer thread", rt.recorder_priority
         else:
             continue
         targets.append(Target(role, f"tid {thread.native_id}", thread.native_id, priority))
