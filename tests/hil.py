@@ -58,6 +58,13 @@ TOLERATED_OVERRUNS = 1_000_000
 BENCH_FEEDBACK_STALE_PERIODS = 20
 BENCH_HEARTBEAT_PRODUCER_S = 0.2
 BENCH_MASTER_HEARTBEAT_TIMEOUT_S = 3 * BENCH_HEARTBEAT_PRODUCER_S
+#: A stall of the relay also delivers a TPDO after the next SYNC has gone out.  The master
+#: takes a feedback as the answer to the latest SYNC it sent (on a CAN wire it arrives well
+#: within the SYNC period), so a TPDO one SYNC late reads as one SYNC period of lag at the
+#: tip: 0.1 mm at Table 1's 10 mm/s, which with the drives' own lag has reached the shipped
+#: watchdog.tip_deviation_mm (0.15 mm).  The bench allows about three late SYNCs; 0.4 mm
+#: stays within limit_clearance_mm (0.5 mm), as the config check asks.
+BENCH_TIP_DEVIATION_MM = 0.4
 _SERVER_URL = re.compile(r"Connect using channel 'ws://localhost:(\d+)/'")
 #: SCHED_FIFO priority of the bus relay and of sim-drives where the user may set one: below the
 #: loop's (loop.realtime.fifo_priority, 80), above everything else, so the two processes that
@@ -263,11 +270,13 @@ def write_hil_config(path: Path, endpoint: CanEndpoint, edit: Callable[[dict], N
 
 def tolerate_relay_stalls(data: dict) -> None:
     """The two-process bench's limits for its transport's stalls (see
-    :data:`BENCH_FEEDBACK_STALE_PERIODS`), in a robot.yaml's ``data``."""
+    :data:`BENCH_FEEDBACK_STALE_PERIODS` and :data:`BENCH_TIP_DEVIATION_MM`), in a
+    robot.yaml's ``data``."""
     drives = data["drives"]
     drives["feedback_stale_periods"] = BENCH_FEEDBACK_STALE_PERIODS
     drives["heartbeat_producer_s"] = BENCH_HEARTBEAT_PRODUCER_S
     drives["master_heartbeat_timeout_s"] = BENCH_MASTER_HEARTBEAT_TIMEOUT_S
+    data["watchdog"]["tip_deviation_mm"] = BENCH_TIP_DEVIATION_MM
 
 
 def initial_q_of_tip(config_path: Path, tip_mm: Sequence[float]) -> tuple[float, float, float, float]:
