@@ -52,7 +52,7 @@ class NodeProbe:
     axis: str | None                    # the configured axis, or None for a scanned node
     answers_sdo: bool
     nmt_state: str | None               # from its heartbeat
-    heartbeat_period_s: float | None    # measured between two heartbeats
+    heartbeat_period_s: float | None    # the mean period of the heartbeats heard
     heartbeat_producer_ms: int | None   # 0x1017
     device_type: int | None             # 0x1000
     vendor_id: int | None               # 0x1018:01

@@ -17,7 +17,7 @@ from typing import Sequence
 import can
 import canopen
 
-from .constants import EDS_PATH, NMT_ENTER_PRE_OPERATIONAL
+from .constants import COB_HEARTBEAT, EDS_PATH, NMT_BOOT_UP, NMT_ENTER_PRE_OPERATIONAL
 from .master import NodeSdo
 from .units import AxisScale, axis_scales
 
@@ -29,23 +29,37 @@ def axis_eds(axis) -> Path:
 
 
 class HeartbeatWatch:
-    """The heartbeats of one node: the last NMT state and the period between the last two."""
+    """The heartbeats of one node: the last NMT state, and the mean period between the first
+    and the last heartbeat heard since the node's boot-up, in the frames' own timestamps (the
+    bus's receive times, so a listener thread kept off a CPU does not stretch the period; a
+    bus whose frames carry no timestamp is timed on arrival)."""
 
     def __init__(self):
         self.state: int | None = None
-        self.times_s: list[float] = []
+        self._first_s: float | None = None
+        self._last_s = 0.0
+        self._beats = 0
         self._lock = threading.Lock()
 
-    def beat(self, state: int) -> None:
+    def on_frame(self, can_id: int, data: bytes, timestamp_s: float) -> None:
+        """A frame on the node's heartbeat COB-ID (a canopen network subscriber)."""
+        if len(data) >= 1:
+            self.beat(data[0] & 0x7F, timestamp_s or time.monotonic())
+
+    def beat(self, state: int, at_s: float) -> None:
         with self._lock:
             self.state = state
-            self.times_s = [*self.times_s[-1:], time.monotonic()]
+            if state == NMT_BOOT_UP or self._first_s is None:
+                self._first_s, self._beats = at_s, 0     # the period counts from here
+            self._last_s = at_s
+            self._beats += 1
 
     @property
     def period_s(self) -> float | None:
         with self._lock:
-            t = self.times_s
-            return t[1] - t[0] if len(t) == 2 else None
+            if self._first_s is None or self._beats < 2:
+                return None
+            return (self._last_s - self._first_s) / (self._beats - 1)
 
 
 class SdoSession:
@@ -77,7 +91,7 @@ class SdoSession:
         node = canopen.RemoteNode(node_id, canopen.import_od(str(eds), node_id))
         self.network.add_node(node)
         watch = HeartbeatWatch()
-        node.nmt.add_heartbeat_callback(watch.beat)
+        self.network.subscribe(COB_HEARTBEAT + node_id, watch.on_frame)
         self.nodes[node_id] = node
         self.sdo[node_id] = (NodeSdo(node, d.sdo_timeout_s, d.sdo_retries, self.counters)
                              if timeout_s is None else NodeSdo(node, timeout_s, 0, self.counters))

@@ -145,3 +145,29 @@ def test_a_bus_that_cannot_be_opened_is_one_line(tmp_path, capsys):
     err = capsys.readouterr().err
     assert code == 5 and len(err.strip().splitlines()) == 1
     assert "no-such-interface" in err
+
+
+def test_the_heartbeat_period_is_the_mean_over_the_frames_timestamps():
+    """A heartbeat that reaches the listener late does not stretch the period: it is timed by
+    the frame's timestamp, and the period is the mean from the first to the last beat; a
+    boot-up starts the count again, and a frame without a timestamp is timed on arrival."""
+    from athena_hil.drivers.sdosession import HeartbeatWatch
+
+    watch = HeartbeatWatch()
+    assert watch.period_s is None and watch.state is None
+    watch.on_frame(0x701, b"\x05", 10.000)
+    assert watch.period_s is None and watch.state == 0x05     # one beat: no period yet
+    for t_s in (10.130, 10.200, 10.300):                       # the second one 30 ms late
+        watch.on_frame(0x701, b"\x85", t_s)                    # the toggle bit is masked
+    assert watch.state == 0x05
+    assert watch.period_s == pytest.approx(0.100, abs=1e-9)
+    watch.on_frame(0x701, b"\x00", 20.0)                       # boot-up: a new count
+    assert watch.state == 0 and watch.period_s is None
+    watch.on_frame(0x701, b"\x7f", 20.1)
+    assert watch.period_s == pytest.approx(0.1, abs=1e-9)
+    watch.on_frame(0x701, b"", 20.2)                           # no state byte: ignored
+    assert watch.state == 0x7F and watch.period_s == pytest.approx(0.1, abs=1e-9)
+    untimed = HeartbeatWatch()
+    untimed.on_frame(0x702, b"\x05", 0.0)
+    untimed.on_frame(0x702, b"\x05", 0.0)
+    assert untimed.period_s is not None and 0.0 <= untimed.period_s < 1.0

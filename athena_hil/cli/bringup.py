@@ -133,7 +133,7 @@ def _hex(value, width: int = 8) -> str:
 
 def format_probe_table(probes) -> str:
     """The probe as a table, one row per node (NMT from its heartbeat, "-" without one;
-    heartbeat: the period measured, "off" for 0x1017 = 0; device 0x1000; errors: entries in
+    heartbeat: the mean period measured, "off" for 0x1017 = 0; device 0x1000; errors: entries in
     0x1003), then per node the error history, the configured objects that do not read back
     as configured (a drive not configured since power-on holds its defaults) and the reads
     that failed."""
