@@ -48,23 +48,27 @@ STOP_TIMEOUT_S = 5.0
 #: A real-time run on a machine busy with other tests: the overrun stop is kept out of reach
 #: (a test of the bus must not end in a stop of the loop's timing).
 TOLERATED_OVERRUNS = 1_000_000
-#: What the two-process bench tolerates of its own transport.  Between the master and the drives
-#: lie three processes, a websocket relay and the GIL of each; on a shared test host that path
-#: has stalled for more than 30 ms, and up to about 80 ms, with every drive well.  The shipped
-#: config reads a stall that long as a dead drive: stale feedback after 3 feedback periods (30 ms
-#: at 100 Hz), a lost heartbeat after 1.5 x 0x1017 = 150 ms.  The bench allows 200 ms of stale
-#: feedback and a 200 ms heartbeat (lost after 300 ms; the drives' consumer time 0x1016 is three
-#: beats, 0.6 s), so FEEDBACK_STALE still comes before HEARTBEAT_LOST.
+#: What both benches tolerate of the simulated drives' answers.  The simulated drives run in a
+#: thread of the test's process (``sim_on_virtual``) or in another process behind a websocket
+#: relay (``hil_bench``); either has left its answers out for 40-80 ms on a shared test host,
+#: and the in-process one once on an idle one (eight SYNCs answered at once after 50 ms), with
+#: every drive well.  The shipped config reads that as a dead drive: stale feedback after 3
+#: feedback periods (30 ms at 100 Hz).  The benches allow 20 (200 ms).
 BENCH_FEEDBACK_STALE_PERIODS = 20
+#: A late answer is also taken for the wrong SYNC: the master takes a feedback as the answer
+#: to the latest SYNC it sent (on a CAN wire it arrives well within the SYNC period), so a TPDO
+#: one SYNC late reads as one SYNC period of lag at the tip: 0.1 mm at Table 1's 10 mm/s,
+#: which with the drives' own lag has reached the shipped watchdog.tip_deviation_mm (0.15 mm).
+#: The benches allow about three late SYNCs; 0.4 mm stays within limit_clearance_mm (0.5 mm),
+#: as the config check asks.
+BENCH_TIP_DEVIATION_MM = 0.4
+#: The relay of the two-process bench has also stalled the heartbeats: the shipped config
+#: loses a heartbeat after 1.5 x 0x1017 = 150 ms.  That bench uses a 200 ms heartbeat (lost
+#: after 300 ms; the drives' consumer time 0x1016 is three beats, 0.6 s), so FEEDBACK_STALE
+#: still comes before HEARTBEAT_LOST.  The in-process bench keeps the shipped 100 ms (the
+#: probe's tests read it back).
 BENCH_HEARTBEAT_PRODUCER_S = 0.2
 BENCH_MASTER_HEARTBEAT_TIMEOUT_S = 3 * BENCH_HEARTBEAT_PRODUCER_S
-#: A stall of the relay also delivers a TPDO after the next SYNC has gone out.  The master
-#: takes a feedback as the answer to the latest SYNC it sent (on a CAN wire it arrives well
-#: within the SYNC period), so a TPDO one SYNC late reads as one SYNC period of lag at the
-#: tip: 0.1 mm at Table 1's 10 mm/s, which with the drives' own lag has reached the shipped
-#: watchdog.tip_deviation_mm (0.15 mm).  The bench allows about three late SYNCs; 0.4 mm
-#: stays within limit_clearance_mm (0.5 mm), as the config check asks.
-BENCH_TIP_DEVIATION_MM = 0.4
 _SERVER_URL = re.compile(r"Connect using channel 'ws://localhost:(\d+)/'")
 #: SCHED_FIFO priority of the bus relay and of sim-drives where the user may set one: below the
 #: loop's (loop.realtime.fifo_priority, 80), above everything else, so the two processes that
@@ -256,12 +260,16 @@ class MasterRun:
 
 
 def write_hil_config(path: Path, endpoint: CanEndpoint, edit: Callable[[dict], None] | None = None) -> Path:
-    """A copy of the shipped robot.yaml whose ``bus:`` names ``endpoint`` (and the overrun stop
-    out of reach, see :data:`TOLERATED_OVERRUNS`), changed further by ``edit(data)``."""
+    """A copy of the shipped robot.yaml whose ``bus:`` names ``endpoint``, with the overrun stop
+    out of reach (:data:`TOLERATED_OVERRUNS`) and the benches' limits for late answers
+    (:data:`BENCH_FEEDBACK_STALE_PERIODS`, :data:`BENCH_TIP_DEVIATION_MM`), changed further by
+    ``edit(data)``."""
     data = yaml.safe_load(config_mod.DEFAULT_CONFIG_PATH.read_text())
     data["bus"] = {"interface": endpoint.interface, "channel": endpoint.channel,
                    "bitrate": endpoint.bitrate}
     data["watchdog"]["max_consecutive_overruns"] = TOLERATED_OVERRUNS
+    data["drives"]["feedback_stale_periods"] = BENCH_FEEDBACK_STALE_PERIODS
+    data["watchdog"]["tip_deviation_mm"] = BENCH_TIP_DEVIATION_MM
     if edit is not None:
         edit(data)
     path.write_text(yaml.safe_dump(data, sort_keys=False))
@@ -269,14 +277,11 @@ def write_hil_config(path: Path, endpoint: CanEndpoint, edit: Callable[[dict], N
 
 
 def tolerate_relay_stalls(data: dict) -> None:
-    """The two-process bench's limits for its transport's stalls (see
-    :data:`BENCH_FEEDBACK_STALE_PERIODS` and :data:`BENCH_TIP_DEVIATION_MM`), in a
-    robot.yaml's ``data``."""
+    """The two-process bench's heartbeat for its relay's stalls (see
+    :data:`BENCH_HEARTBEAT_PRODUCER_S`), in a robot.yaml's ``data``."""
     drives = data["drives"]
-    drives["feedback_stale_periods"] = BENCH_FEEDBACK_STALE_PERIODS
     drives["heartbeat_producer_s"] = BENCH_HEARTBEAT_PRODUCER_S
     drives["master_heartbeat_timeout_s"] = BENCH_MASTER_HEARTBEAT_TIMEOUT_S
-    data["watchdog"]["tip_deviation_mm"] = BENCH_TIP_DEVIATION_MM
 
 
 def initial_q_of_tip(config_path: Path, tip_mm: Sequence[float]) -> tuple[float, float, float, float]:
@@ -331,8 +336,8 @@ def hil_bench(tmp_path: Path, *, sim_args: Sequence[str] = (), wait_for_boot: bo
               vcan0: bool = False) -> Iterator[HilBench]:
     """Start the bus (python-can-remote server, or vcan0 with ``vcan0=True``), a frame monitor,
     and ``athena-hil sim-drives SIM_ARGS`` standing at ``initial_tip_mm`` (default the config's
-    X0) -- then yield the :class:`HilBench`.  The config is the shipped one on that bus, with
-    the bench's stall limits (:func:`tolerate_relay_stalls`), then ``edit_config``.
+    X0) -- then yield the :class:`HilBench`.  The config is :func:`write_hil_config`'s on that
+    bus, with the relay's heartbeat (:func:`tolerate_relay_stalls`), then ``edit_config``.
     ``wait_for_boot``: wait (bounded) for every node's boot-up message before yielding.
     Everything is stopped on the way out."""
     with contextlib.ExitStack() as stack:
