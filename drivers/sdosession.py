@@ -65,11 +65,10 @@ class HeartbeatWatch:
 class SdoSession:
     """The configured nodes of ``cfg`` over SDO on ``bus`` (see the module docstring); a
     context manager.  ``extra_node_ids`` adds nodes beyond the configured ones (``probe
-    --scan``), read with the shipped EDS, one SDO attempt of ``extra_timeout_s`` each (default
-    ``drives.sdo_timeout_s`` with its retries)."""
+    --scan``), read with the shipped EDS; every node's transfers take ``drives.sdo_timeout_s``
+    with its retries."""
 
-    def __init__(self, cfg, bus: can.BusABC, *, extra_node_ids: Sequence[int] = (),
-                 extra_timeout_s: float | None = None):
+    def __init__(self, cfg, bus: can.BusABC, *, extra_node_ids: Sequence[int] = ()):
         self.cfg = cfg
         self.bus = bus
         d = cfg.drives
@@ -83,19 +82,30 @@ class SdoSession:
             self._add(axis.node_id, axis_eds(axis))
         for node_id in extra_node_ids:
             if node_id not in self.nodes:
-                self._add(node_id, EDS_PATH, extra_timeout_s)
+                self._add(node_id, EDS_PATH)
         self._notifier: can.Notifier | None = None
 
-    def _add(self, node_id: int, eds: Path, timeout_s: float | None = None) -> None:
+    def _add(self, node_id: int, eds: Path) -> None:
         d = self.cfg.drives
         node = canopen.RemoteNode(node_id, canopen.import_od(str(eds), node_id))
         self.network.add_node(node)
         watch = HeartbeatWatch()
         self.network.subscribe(COB_HEARTBEAT + node_id, watch.on_frame)
         self.nodes[node_id] = node
-        self.sdo[node_id] = (NodeSdo(node, d.sdo_timeout_s, d.sdo_retries, self.counters)
-                             if timeout_s is None else NodeSdo(node, timeout_s, 0, self.counters))
+        self.sdo[node_id] = NodeSdo(node, d.sdo_timeout_s, d.sdo_retries, self.counters)
         self.heartbeats[node_id] = watch
+
+    def search(self) -> None:
+        """Ask every node id 1..127 at once for 0x1000 (one SDO upload request each, the way
+        canopen's NodeScanner searches); the answers, and any other frame a node sends, show
+        in :meth:`seen_node_ids`.  The session must be entered (its notifier running)."""
+        self.network.scanner.reset()
+        self.network.scanner.search()
+
+    def seen_node_ids(self) -> set[int]:
+        """The node ids that sent an SDO answer, heartbeat, TPDO or EMCY since :meth:`search`
+        (or since the session was entered)."""
+        return set(self.network.scanner.nodes)
 
     def __enter__(self) -> "SdoSession":
         self._notifier = can.Notifier(self.bus, self.network.listeners, timeout=0.01)

@@ -20,7 +20,9 @@ from athena_hil.cli.busargs import add_bus_arguments, apply_bus_arguments
 from athena_hil.config import AXIS_NAMES
 from athena_hil.shell.outcome import EXIT_FAULT_STOP, EXIT_INTERRUPTED, EXIT_OK, EXIT_REFUSED
 
-SCAN_TIMEOUT_S = 0.05           # probe --scan: an id without an SDO answer within this is absent
+#: probe --scan: an id that has neither answered the SDO read of 0x1000 sent to every id at
+#: once nor sent any other frame within this is absent.
+SCAN_WINDOW_S = 0.5
 
 
 class BringUpRefused(Exception):
@@ -86,16 +88,19 @@ def _cmd_probe(args: argparse.Namespace, cfg) -> int:
     from athena_hil.drivers.probe import probe_node
     from athena_hil.drivers.sdosession import SdoSession
 
-    # canopen logs every unanswered upload (a scan has many); the probe reports them itself
+    # canopen logs every unanswered upload; the probe reports them itself
     logging.getLogger("canopen").setLevel(logging.ERROR)
     configured = {a.node_id: (i, a.name) for i, a in enumerate(cfg.drives.axes)}
     extra = [n for n in range(1, 128) if n not in configured] if args.scan else []
     listen_s = args.listen if args.listen is not None else 2.5 * cfg.drives.heartbeat_producer_s
     bus = _open(cfg)
     try:
-        with SdoSession(cfg, bus, extra_node_ids=extra, extra_timeout_s=SCAN_TIMEOUT_S) as session:
-            time.sleep(max(0.0, listen_s))
-            ids = list(configured) + [n for n in extra if _present(session, n)]
+        with SdoSession(cfg, bus, extra_node_ids=extra) as session:
+            if args.scan:
+                session.search()
+            time.sleep(max(0.0, listen_s, SCAN_WINDOW_S if args.scan else 0.0))
+            seen = session.seen_node_ids()
+            ids = list(configured) + [n for n in extra if n in seen]
             probes = []
             for n in ids:
                 hb = session.heartbeats[n]
@@ -120,11 +125,6 @@ class _Silent:
     def read(self, index: int, subindex: int) -> int:
         from athena_hil.drivers.configuration import SdoNoAnswer
         raise SdoNoAnswer("STOPPED: no SDO served")
-
-
-def _present(session, node_id: int) -> bool:
-    """A scanned id is present if it sent a heartbeat or answers an SDO read of 0x1000."""
-    return session.heartbeats[node_id].state is not None or session.sdo[node_id].answers()
 
 
 def _hex(value, width: int = 8) -> str:
