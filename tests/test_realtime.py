@@ -258,7 +258,7 @@ sim.start()
 other = threading.Thread(target=stop.wait, name="something-else", daemon=True)
 other.start()
 import tempfile, pathlib
-from athena_hil.drivers.buslog import BusLog
+from athena_hil.drivers.buslog import WRITER_THREAD_NAME, BusLog
 bus_log = BusLog(pathlib.Path(tempfile.mkdtemp()) / "can.log", "can0")
 session = apply_realtime(dataclasses.replace(rt, cpu_affinity=(0,)))
 during = {"loop": os.sched_getscheduler(0) & ~os.SCHED_RESET_ON_FORK,
@@ -269,7 +269,7 @@ during = {"loop": os.sched_getscheduler(0) & ~os.SCHED_RESET_ON_FORK,
           "other_affinity": sorted(os.sched_getaffinity(other.native_id)),
           "other": os.sched_getscheduler(other.native_id),
           "bus_log": [os.sched_getparam(t.native_id).sched_priority
-                      for t in threading.enumerate() if t.name == "can.log writer"],
+                      for t in threading.enumerate() if t.name == WRITER_THREAD_NAME],
           "notifier": [os.sched_getparam(t.native_id).sched_priority
                        for t in threading.enumerate() if t.name.startswith("Notifier for bus")]}
 session.restore()
